@@ -1,0 +1,91 @@
+"""Regular voxel grids in world space (km) and trilinear sampling.
+
+A grid covers the axis-aligned box ``[lower, upper]``; voxel ``[ix, iy, iz]`` has its centre at
+``lower + (i + 0.5) * spacing``. Values outside the box are 0 (density) unless a padding mode says
+otherwise. Sampling uses ``torch.nn.functional.grid_sample`` with ``align_corners=False``, whose
+convention is exactly this one, so it is differentiable in both the values and the points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Box ``[lower, upper]`` (km) split into ``shape = (nx, ny, nz)`` voxels."""
+
+    lower: tuple[float, float, float]
+    upper: tuple[float, float, float]
+    shape: tuple[int, int, int]
+
+    def __post_init__(self) -> None:
+        if len(self.lower) != 3 or len(self.upper) != 3 or len(self.shape) != 3:
+            raise ValueError("GridSpec needs 3 values each for lower, upper and shape")
+        for a, b in zip(self.lower, self.upper):
+            if not b > a:
+                raise ValueError(f"GridSpec upper {self.upper} must exceed lower {self.lower} on every axis")
+        if min(self.shape) < 1:
+            raise ValueError(f"GridSpec shape must be positive, got {self.shape}")
+
+    @property
+    def spacing(self) -> tuple[float, float, float]:
+        """Voxel edge lengths (km) along x, y, z."""
+        return tuple((u - l) / n for l, u, n in zip(self.lower, self.upper, self.shape))
+
+    @property
+    def num_voxels(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+    def axis_centres(self, axis: int, device=None, dtype=torch.float32) -> torch.Tensor:
+        """Voxel-centre coordinates along one axis, shape (n_axis,)."""
+        h = self.spacing[axis]
+        return self.lower[axis] + (torch.arange(self.shape[axis], device=device, dtype=dtype) + 0.5) * h
+
+    def voxel_centres(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """World positions of all voxel centres, shape (nx, ny, nz, 3)."""
+        axes = [self.axis_centres(a, device, dtype) for a in range(3)]
+        return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
+
+    def to_normalized(self, points: torch.Tensor) -> torch.Tensor:
+        """World points (..., 3) -> grid_sample coordinates in [-1, 1], last axis ordered (z, y, x)."""
+        lo = torch.tensor(self.lower, dtype=points.dtype, device=points.device)
+        hi = torch.tensor(self.upper, dtype=points.dtype, device=points.device)
+        return ((points - lo) / (hi - lo) * 2.0 - 1.0).flip(-1)
+
+
+@dataclass
+class DensityGrid:
+    """Cloud density (dimensionless, scaled to extinction by the medium) on a ``GridSpec``.
+
+    ``values`` has shape (nx, ny, nz)."""
+
+    values: torch.Tensor
+    spec: GridSpec
+
+    def __post_init__(self) -> None:
+        if tuple(self.values.shape) != tuple(self.spec.shape):
+            raise ValueError(f"density grid values have shape {tuple(self.values.shape)}, spec says {self.spec.shape}")
+
+
+def sample_grid(values: torch.Tensor, spec: GridSpec, points: torch.Tensor, padding: str = "zeros") -> torch.Tensor:
+    """Trilinear interpolation of voxel values at world points.
+
+    Args:
+        values: (nx, ny, nz) or (C, nx, ny, nz) voxel values.
+        spec: the grid's geometry.
+        points: (..., 3) world positions (km).
+        padding: ``"zeros"`` (outside is 0) or ``"border"`` (outside takes the nearest face value).
+    Returns:
+        (...) for a single-channel grid, (..., C) for a multi-channel one.
+    """
+    single = values.dim() == 3
+    vol = values[None, None] if single else values[None]
+    lead = points.shape[:-1]
+    coords = spec.to_normalized(points).reshape(1, 1, 1, -1, 3).to(vol.dtype)
+    out = F.grid_sample(vol, coords, mode="bilinear", padding_mode=padding, align_corners=False)
+    out = out.reshape(vol.shape[1], -1)
+    return out[0].reshape(lead) if single else out.t().reshape(*lead, vol.shape[1])

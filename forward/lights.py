@@ -1,0 +1,59 @@
+"""Emitters and the medium's optical properties, kept separate from the density data.
+
+Directions: ``Sun.direction`` points from the scene **towards** the sun; light travels along
+``-direction``. Irradiance and radiance are RGB (linear), see ``forward`` for units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+
+def direction_from_angles(elevation_deg, azimuth_deg) -> torch.Tensor:
+    """Unit vector towards a body at ``elevation`` above the horizon (degrees) and ``azimuth``
+    measured counter-clockwise from world +x towards +y (degrees). Accepts tensors (differentiable)."""
+    el = torch.deg2rad(torch.as_tensor(elevation_deg, dtype=torch.get_default_dtype()))
+    az = torch.deg2rad(torch.as_tensor(azimuth_deg, dtype=el.dtype))
+    return torch.stack((torch.cos(el) * torch.cos(az), torch.cos(el) * torch.sin(az), torch.sin(el)), -1)
+
+
+def angles_from_direction(direction: torch.Tensor) -> tuple[float, float]:
+    """Inverse of ``direction_from_angles``: (elevation, azimuth) in degrees."""
+    d = direction / direction.norm()
+    return math.degrees(math.asin(float(d[2].clamp(-1, 1)))), math.degrees(math.atan2(float(d[1]), float(d[0])))
+
+
+@dataclass
+class Sun:
+    """Directional light: unit ``direction`` towards the sun (3,), RGB ``irradiance`` (3,) on a plane
+    normal to the beam, at the cloud (after the air, if an atmosphere is used)."""
+
+    direction: torch.Tensor
+    irradiance: torch.Tensor
+
+
+@dataclass
+class ConstantSky:
+    """Uniform sky radiance (RGB, (3,)) from every direction, including below the horizon unless
+    ``ground_radiance`` is given for the lower hemisphere."""
+
+    radiance: torch.Tensor
+    ground_radiance: torch.Tensor | None = None
+
+
+@dataclass
+class Medium:
+    """Optical properties of cloud matter.
+
+    extinction (km^-1) = ``extinction_scale`` x density; ``albedo`` is the single-scattering albedo
+    (scattering / extinction); the phase function is ``rayleigh_fraction`` x Rayleigh +
+    (1 - ``rayleigh_fraction``) x ``phase_model`` with parameter ``g``."""
+
+    extinction_scale: torch.Tensor | float
+    albedo: torch.Tensor | float = 0.99
+    g: torch.Tensor | float = 0.85
+    phase_model: str = "cornette_shanks"
+    rayleigh_fraction: torch.Tensor | float = 0.05

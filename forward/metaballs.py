@@ -1,0 +1,201 @@
+"""Metaball (soft-object) density fields, the paper's section 4.
+
+Each ball has a centre ``c`` (km), radius ``R`` (km) and density ``d`` at its centre; the field is
+``rho(x) = sum_b d_b f(|x - c_b|^2 / R_b^2)`` with the degree-6 soft-object kernel of Wyvill, McPheeters
+& Wyvill (1986), the one used by the paper's reference [21] (Nishita & Nakamae 1994, "A method for
+displaying metaballs by using Bezier clipping"):
+
+    f(q) = 1 - (4/9) q^3 + (17/9) q^2 - (22/9) q,   q = r^2 / R^2 <= 1;   f = 0 beyond R.
+
+It is a polynomial of degree 6 in r but of degree 3 in r^2, so it needs no square root; f(0) = 1,
+f(1) = 0 and f'(1) = 0, so the field and its gradient are continuous at the ball's edge, and
+f(1/4) = 1/2 (half density at half radius). Along a ray, r^2 is quadratic in the ray parameter, so
+each ball's density on the ray is a degree-6 polynomial: that is what the paper's Bezier clipping
+exploits, and what ``metaball_optical_depth`` integrates exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from forward.grid import GridSpec
+from forward.safe import safe_sqrt
+
+# f(q) = sum_k KERNEL_COEFFS[k] q^k
+KERNEL_COEFFS = (1.0, -22.0 / 9.0, 17.0 / 9.0, -4.0 / 9.0)
+
+
+def wyvill_kernel(q: torch.Tensor) -> torch.Tensor:
+    """Soft-object kernel of q = r^2 / R^2 (dimensionless), 0 for q >= 1."""
+    qc = torch.clamp(q, 0.0, 1.0)
+    value = 1.0 + qc * (-22.0 / 9.0 + qc * (17.0 / 9.0 - 4.0 / 9.0 * qc))
+    return torch.where(q < 1.0, value, torch.zeros_like(value))
+
+
+def _check_balls(centres: torch.Tensor, radii: torch.Tensor, densities: torch.Tensor) -> None:
+    if centres.dim() != 2 or centres.shape[-1] != 3:
+        raise ValueError(f"metaball centres must have shape (B, 3), got {tuple(centres.shape)}")
+    if radii.shape != centres.shape[:1] or densities.shape != centres.shape[:1]:
+        raise ValueError(
+            f"metaball radii {tuple(radii.shape)} and densities {tuple(densities.shape)} must have shape ({centres.shape[0]},)"
+        )
+
+
+def metaball_density(points: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor, densities: torch.Tensor) -> torch.Tensor:
+    """Dense evaluation of the field at points (..., 3) -> (...). Memory O(points x balls): use it for
+    few points (tests, Monte Carlo); ``voxelize_metaballs`` is the memory-safe path for grids."""
+    _check_balls(centres, radii, densities)
+    d2 = ((points[..., None, :] - centres) ** 2).sum(-1)
+    return (densities * wyvill_kernel(d2 / radii**2)).sum(-1)
+
+
+def metaball_bounds(centres: torch.Tensor, radii: torch.Tensor) -> tuple[list[float], list[float]]:
+    """Axis-aligned box (km) holding every ball's support."""
+    c, r = centres.detach(), radii.detach()[:, None]
+    return (c - r).min(0).values.tolist(), (c + r).max(0).values.tolist()
+
+
+def grid_spec_for_metaballs(
+    centres: torch.Tensor, radii: torch.Tensor, resolution: int = 96, margin_voxels: float = 1.0
+) -> GridSpec:
+    """Grid of cubic voxels over the balls' support: ``resolution`` voxels along the longest axis,
+    plus ``margin_voxels`` of empty space on each side."""
+    lo, hi = metaball_bounds(centres, radii)
+    extent = max(h - l for l, h in zip(lo, hi))
+    h = extent / max(resolution - 2 * margin_voxels, 1)
+    shape = tuple(max(int(math.ceil((b - a) / h + 2 * margin_voxels)), 1) for a, b in zip(lo, hi))
+    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
+    lower = tuple(m - n * h / 2 for m, n in zip(mid, shape))
+    upper = tuple(m + n * h / 2 for m, n in zip(mid, shape))
+    return GridSpec(lower, upper, shape)
+
+
+def voxelize_metaballs(
+    centres: torch.Tensor,
+    radii: torch.Tensor,
+    densities: torch.Tensor,
+    spec: GridSpec,
+    max_elements: int = 4_000_000,
+) -> torch.Tensor:
+    """Density at every voxel centre, shape ``spec.shape``; differentiable in all ball parameters.
+
+    Only voxels inside each ball's bounding box are touched: balls are grouped by box size, each group
+    evaluated on its boxes in chunks of at most ``max_elements`` samples and scattered with
+    ``index_add``, so memory is O(voxels + chunk), never O(balls x voxels).
+    """
+    _check_balls(centres, radii, densities)
+    device, dtype = centres.device, centres.dtype
+    nx, ny, nz = spec.shape
+    lo = torch.tensor(spec.lower, dtype=dtype, device=device)
+    h = torch.tensor(spec.spacing, dtype=dtype, device=device)
+    shape_t = torch.tensor(spec.shape, device=device)
+    out = torch.zeros(spec.num_voxels, dtype=dtype, device=device)
+    if centres.shape[0] == 0:
+        return out.reshape(spec.shape)
+
+    c, r = centres.detach(), radii.detach()[:, None]
+    first = torch.floor((c - r - lo) / h - 0.5).long().clamp_min(0)  # (B, 3)
+    last = torch.ceil((c + r - lo) / h - 0.5).long()
+    last = torch.minimum(last, shape_t - 1)
+    size = (last - first + 1).clamp_min(0)  # (B, 3)
+    box = size.max(1).values  # (B,)
+    inside = box > 0
+    # group by box edge rounded up to a multiple of 4 voxels
+    edge = ((box + 3) // 4) * 4
+    for k in torch.unique(edge[inside]).tolist():
+        members = torch.nonzero(inside & (edge == k)).flatten()
+        offs = torch.arange(k, device=device)
+        grid_off = torch.stack(torch.meshgrid(offs, offs, offs, indexing="ij"), -1).reshape(-1, 3)  # (k^3, 3)
+        per_chunk = max(1, max_elements // grid_off.shape[0])
+        for start in range(0, members.numel(), per_chunk):
+            ids = members[start : start + per_chunk]
+            idx = first[ids][:, None, :] + grid_off[None]  # (b, k^3, 3)
+            valid = (idx <= last[ids][:, None, :]).all(-1)
+            idx = torch.minimum(idx, shape_t - 1)
+            pos = lo + (idx.to(dtype) + 0.5) * h
+            q = ((pos - centres[ids][:, None, :]) ** 2).sum(-1) / radii[ids][:, None] ** 2
+            val = densities[ids][:, None] * wyvill_kernel(q) * valid
+            flat = (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
+            out = out.index_add(0, flat.reshape(-1), val.reshape(-1))
+    return out.reshape(spec.shape)
+
+
+def ray_ball_intervals(origins: torch.Tensor, directions: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor):
+    """Entry and exit ray parameters (km) of each ray with each ball.
+
+    Args: origins, directions (R, 3) with unit directions; centres (B, 3); radii (B,).
+    Returns: (t_in, t_out, hit), each (R, B); t_in/t_out are only meaningful where hit.
+    """
+    oc = origins[:, None, :] - centres[None]  # (R, B, 3)
+    b = (oc * directions[:, None, :]).sum(-1)
+    c = (oc * oc).sum(-1) - radii[None] ** 2
+    disc = b * b - c
+    hit = disc > 0
+    root = safe_sqrt(disc)
+    return -b - root, -b + root, hit
+
+
+def ray_metaball_hull(origins: torch.Tensor, directions: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor,
+                      chunk: int = 8192):
+    """Per ray, the smallest interval [t_near, t_far] (km, t >= 0) holding every ball it crosses, used to
+    skip empty space. Rays that miss every ball get t_near = t_far = 0. No gradient (the field vanishes
+    at the interval ends, so the bounds carry none)."""
+    t_near, t_far = [], []
+    with torch.no_grad():
+        for s in range(0, origins.shape[0], chunk):
+            t_in, t_out, hit = ray_ball_intervals(origins[s : s + chunk], directions[s : s + chunk], centres, radii)
+            hit = hit & (t_out > 0)
+            big = torch.finfo(t_in.dtype).max
+            near = torch.where(hit, t_in.clamp_min(0), torch.full_like(t_in, big)).min(1).values
+            far = torch.where(hit, t_out, torch.zeros_like(t_out)).max(1).values
+            any_hit = hit.any(1)
+            t_near.append(torch.where(any_hit, near, torch.zeros_like(near)))
+            t_far.append(torch.where(any_hit, far, torch.zeros_like(far)))
+    return torch.cat(t_near), torch.cat(t_far)
+
+
+def _kernel_antiderivative(u: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """integral_0^u f(s^2 + m) ds for the soft-object kernel (f as polynomial in q = s^2 + m)."""
+    a0, a1, a2, a3 = KERNEL_COEFFS
+    # f(s^2+m) = sum_j b_j s^(2j); expand (s^2+m)^k with binomials
+    b0 = a0 + a1 * m + a2 * m**2 + a3 * m**3
+    b1 = a1 + 2 * a2 * m + 3 * a3 * m**2
+    b2 = a2 + 3 * a3 * m
+    b3 = a3
+    u2 = u * u
+    return u * (b0 + u2 * (b1 / 3.0 + u2 * (b2 / 5.0 + u2 * b3 / 7.0)))
+
+
+def metaball_optical_depth(
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    centres: torch.Tensor,
+    radii: torch.Tensor,
+    densities: torch.Tensor,
+    t_min: torch.Tensor | float = 0.0,
+    t_max: torch.Tensor | float = float("inf"),
+) -> torch.Tensor:
+    """Exact integral of the metaball density along rays, from t_min to t_max (km x density).
+
+    With q(t) = (t - t_c)^2 / R^2 + m along the ray, each ball's density is the degree-6 polynomial
+    d f(q(t)); its antiderivative is closed-form. Multiply by the extinction scale for optical depth.
+
+    Args: origins, directions (R, 3) (unit directions); balls (B, 3), (B,), (B,); t_min, t_max scalars
+    or (R,). Returns (R,).
+    """
+    _check_balls(centres, radii, densities)
+    oc = origins[:, None, :] - centres[None]
+    t_c = -(oc * directions[:, None, :]).sum(-1)  # (R, B) closest approach
+    m = ((oc * oc).sum(-1) - t_c**2) / radii**2  # (R, B) q at closest approach
+    half = safe_sqrt(1.0 - m)  # half chord in units of R
+    t_lo = torch.as_tensor(t_min, dtype=origins.dtype, device=origins.device)
+    t_hi = torch.as_tensor(t_max, dtype=origins.dtype, device=origins.device)
+    t_lo = t_lo.reshape(-1, 1) if t_lo.dim() else t_lo
+    t_hi = t_hi.reshape(-1, 1) if t_hi.dim() else t_hi
+    u_lo = torch.maximum((t_lo - t_c) / radii, -half)
+    u_hi = torch.minimum(torch.clamp((t_hi - t_c) / radii, max=1e30), half)
+    u_hi = torch.maximum(u_hi, u_lo)
+    integral = radii * (_kernel_antiderivative(u_hi, m) - _kernel_antiderivative(u_lo, m))
+    return (densities * torch.where(m < 1.0, integral, torch.zeros_like(integral))).sum(-1)
