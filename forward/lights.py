@@ -57,3 +57,15 @@ class Medium:
     g: torch.Tensor | float = 0.85
     phase_model: str = "cornette_shanks"
     rayleigh_fraction: torch.Tensor | float = 0.05
+
+
+def constant_sky_radiance(sky: ConstantSky, directions: torch.Tensor) -> torch.Tensor:
+    """Radiance (..., 3) arriving from ``directions`` (..., 3) (unit vectors towards the sky point)."""
+    rad = sky.radiance.to(directions.dtype).expand(*directions.shape[:-1], 3)
+    if sky.ground_radiance is None:
+        return rad
+    below = (directions[..., 2:3] < 0).to(directions.dtype)
+    return rad * (1 - below) + sky.ground_radiance.to(directions.dtype) * below
+
+
+ConstantSky.radiance_towards = constant_sky_radiance  # type: ignore[attr-defined]

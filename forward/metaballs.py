@@ -104,20 +104,30 @@ def voxelize_metaballs(
     inside = box > 0
     # group by box edge rounded up to a multiple of 4 voxels
     edge = ((box + 3) // 4) * 4
+    strides = (ny * nz, nz, 1)
     for k in torch.unique(edge[inside]).tolist():
         members = torch.nonzero(inside & (edge == k)).flatten()
         offs = torch.arange(k, device=device)
-        grid_off = torch.stack(torch.meshgrid(offs, offs, offs, indexing="ij"), -1).reshape(-1, 3)  # (k^3, 3)
-        per_chunk = max(1, max_elements // grid_off.shape[0])
+        per_chunk = max(1, max_elements // (k**3))
         for start in range(0, members.numel(), per_chunk):
             ids = members[start : start + per_chunk]
-            idx = first[ids][:, None, :] + grid_off[None]  # (b, k^3, 3)
-            valid = (idx <= last[ids][:, None, :]).all(-1)
-            idx = torch.minimum(idx, shape_t - 1)
-            pos = lo + (idx.to(dtype) + 0.5) * h
-            q = ((pos - centres[ids][:, None, :]) ** 2).sum(-1) / radii[ids][:, None] ** 2
-            val = densities[ids][:, None] * wyvill_kernel(q) * valid
-            flat = (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
+            # separable: per axis, the voxel indices, their validity and squared distances (b, k)
+            q = 0.0
+            flat = 0
+            valid = True
+            for axis in range(3):
+                idx = first[ids, axis][:, None] + offs  # (b, k)
+                ok = idx <= last[ids, axis][:, None]
+                idx = torch.minimum(idx, shape_t[axis] - 1)
+                pos = lo[axis] + (idx.to(dtype) + 0.5) * h[axis]
+                d2 = (pos - centres[ids, axis][:, None]) ** 2
+                view = [-1, 1, 1, 1]
+                view[axis + 1] = k
+                q = q + d2.reshape(view)
+                flat = flat + (idx * strides[axis]).reshape(view)
+                valid = valid & ok.reshape(view)
+            val = densities[ids].reshape(-1, 1, 1, 1) * wyvill_kernel(q / radii[ids].reshape(-1, 1, 1, 1) ** 2)
+            val = torch.where(valid, val, torch.zeros_like(val))
             out = out.index_add(0, flat.reshape(-1), val.reshape(-1))
     return out.reshape(spec.shape)
 

@@ -7,7 +7,7 @@ before and after scattering (0 = straight on, forward scattering).
 * Cornette-Shanks (CS, the paper's eq. 5, Cornette & Shanks 1992, Appl. Opt. 31, 3152):
   the paper writes F = 3 (1 - g^2) (1 + mu^2) / (2 (2 + g^2) (1 + g^2 - 2 g mu)^(3/2)) with
   (1/4pi) * integral(F) = 1, so p = F / (4 pi). Its mean cosine is **not** g but
-  3 g (4 + g^2) / (5 (2 + g^2)) (e.g. 0.85 -> 0.773); ``cornette_shanks_mean_cosine`` gives it and
+  3 g (4 + g^2) / (5 (2 + g^2)) (e.g. g = 0.85 -> 0.885; g = 0.5 -> 0.567); ``cornette_shanks_mean_cosine`` gives it and
   ``cornette_shanks_g_from_mean_cosine`` inverts it. At g = 0 it is exactly Rayleigh.
 * Rayleigh: p = 3 (1 + mu^2) / (16 pi).
 * The paper's cloud phase function is the mixture ``f_R * Rayleigh + (1 - f_R) * CS`` with f_R = 5 %.

@@ -1,0 +1,215 @@
+"""The ``cloudfit`` command line: render, sky, model, fit, generate.
+
+Bad input (a scene, a config, an image) ends with one line on stderr naming the file, the key, what
+was expected and what was found, and exit status 2; never a traceback from deep inside torch."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from cloudfit.errors import CloudfitInputError
+
+
+def _stage(name: str, timings: dict):
+    class _S:
+        def __enter__(self):
+            self.t = time.perf_counter()
+            print(f"[cloudfit] {name} ...", file=sys.stderr, flush=True)
+
+        def __exit__(self, *exc):
+            dt = time.perf_counter() - self.t
+            timings[name] = dt
+            if exc[0] is None:
+                print(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr, flush=True)
+
+    return _S()
+
+
+def cmd_render(args) -> int:
+    import numpy as np
+    import torch
+
+    from cloudfit.imageio import auto_exposure, check_writable, write_exr, write_png_preview
+    from cloudfit.presets import preset
+    from cloudfit.scene import build_scene, load_scene, parse_scene
+    from forward.render import render
+
+    timings: dict[str, float] = {}
+    out = check_writable(args.output, "EXR output")
+    if out.suffix.lower() != ".exr":
+        raise CloudfitInputError("output must be an .exr file", file=str(out), expected="*.exr", got=out.suffix)
+    with _stage("load scene", timings):
+        if args.preset:
+            cfg = parse_scene(preset(args.preset), file=f"preset:{args.preset}")
+        elif args.scene:
+            cfg = load_scene(args.scene)
+        else:
+            raise CloudfitInputError("nothing to render", expected="a SCENE.toml or --preset NAME", got=None)
+        for override in args.set or []:
+            cfg = _apply_override(cfg, override)
+    with _stage("build density grid and lights", timings):
+        st = build_scene(cfg)
+        hull = st.ray_hull()
+    with _stage("render", timings), torch.no_grad():
+        res = render(st.density, st.medium, st.sun, st.sky, st.camera, st.settings, hull)
+    for k, v in res.timings.items():
+        print(f"[cloudfit]   {k}: {v:.3f} s", file=sys.stderr)
+    if res.info:
+        print(f"[cloudfit]   info: {json.dumps(res.info, default=str)}", file=sys.stderr)
+    with _stage("write EXR and PNG", timings):
+        rgb = res.radiance.float().cpu().numpy()
+        layers = {}
+        if cfg.output.aovs:
+            layers["depth"] = res.depth.float().cpu().numpy()
+            for name, comp in res.components.items():
+                layers[name] = comp.float().cpu().numpy()
+        write_exr(out, rgb, res.alpha.float().cpu().numpy(), layers)
+        exposure = cfg.output.exposure if cfg.output.exposure is not None else auto_exposure(rgb)
+        png = out.with_suffix(".png")
+        write_png_preview(png, rgb, exposure)
+    if not np.isfinite(rgb).all():
+        raise RuntimeError("render produced non-finite values; please report this scene")
+    print(f"wrote {out} and {png} (PNG exposure {exposure:+.2f} stops); total {sum(timings.values()):.2f} s")
+    return 0
+
+
+def _apply_override(cfg, text: str):
+    """``--set section.key=value`` (value parsed as TOML)."""
+    import tomllib
+
+    from cloudfit.scene import parse_scene
+
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise CloudfitInputError("bad --set", key="--set", expected="section.key=value", got=text)
+    path, value = text.split("=", 1)
+    section, key = path.split(".", 1)
+    data = cfg.to_dict()
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value
+    data.setdefault(section, {})[key] = parsed
+    return parse_scene(data, file=cfg.source, base_dir=cfg.base_dir)
+
+
+def cmd_sky(args) -> int:
+    from cloudfit.imageio import check_writable
+    from cloudfit.sky_export import export_sky
+
+    check_writable(args.output, "sky EXR")
+    t = time.perf_counter()
+    path = export_sky(args.output, args.sun_elevation, args.sun_azimuth, width=args.width, height=args.height,
+                      altitude_km=args.altitude, ground_albedo=args.ground_albedo)
+    print(f"wrote {path} in {time.perf_counter() - t:.2f} s")
+    return 0
+
+
+def cmd_model(args) -> int:
+    from cloudfit.imageio import check_writable
+    from cloudfit.model_cli import model_command
+
+    check_writable(args.output, "scene TOML")
+    t = time.perf_counter()
+    path = model_command(args.type, args.seed, args.output, n_balls=args.balls, levels=args.levels,
+                         flat_bottom=args.flat_bottom)
+    print(f"wrote {path} in {time.perf_counter() - t:.2f} s")
+    return 0
+
+
+def cmd_fit(args) -> int:
+    from cloudfit.fit.cli import fit_command
+
+    return fit_command(args)
+
+
+def cmd_generate(args) -> int:
+    from cloudfit.dataset import generate_command
+
+    return generate_command(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="cloudfit", description=(
+        "Differentiable cloud rendering and fitting after Nishita, Dobashi & Nakamae (SIGGRAPH 1996). "
+        "World units are km, extinction km^-1, +z up; see docs/scene-format.md."))
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("render", help="render a scene to linear EXR (+ sRGB PNG preview)",
+                       description="Render SCENE.toml (or a built-in preset) to a linear HDR OpenEXR with "
+                                   "RGB, alpha = 1 - transmittance and AOV layers (depth in km, per light path "
+                                   "radiance), plus an sRGB PNG preview next to it.")
+    r.add_argument("scene", nargs="?", help="scene TOML file (see docs/scene-format.md)")
+    r.add_argument("--preset", choices=["cumulus"], help="render a built-in scene instead of a file")
+    r.add_argument("-o", "--output", default="render.exr", help="output .exr path (default: render.exr)")
+    r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a scene key, value in TOML syntax (repeatable), e.g. --set render.multiple_scattering='\"auto\"'")
+    r.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("sky", help="export the atmosphere's sky as an equirectangular EXR",
+                       description="Compute the Rayleigh+Mie sky for a sun position and write it as an "
+                                   "equirectangular linear EXR (+ PNG preview).")
+    s.add_argument("--sun-elevation", type=float, required=True, help="sun elevation in degrees (may be negative)")
+    s.add_argument("--sun-azimuth", type=float, default=0.0, help="sun azimuth in degrees, counter-clockwise from +x")
+    s.add_argument("--width", type=int, default=1024, help="panorama width in pixels")
+    s.add_argument("--height", type=int, default=512, help="panorama height in pixels")
+    s.add_argument("--altitude", type=float, default=0.0, help="observer altitude in km")
+    s.add_argument("--ground-albedo", type=float, default=0.1, help="Lambertian ground albedo")
+    s.add_argument("-o", "--output", default="sky.exr", help="output .exr path")
+    s.set_defaults(func=cmd_sky)
+
+    m = sub.add_parser("model", help="grow a fractal metaball cloud and write a scene",
+                       description="Grow a cloud by the paper's fractal metaball method (section 4) and write "
+                                   "a scene TOML plus its metaball file.")
+    m.add_argument("--type", default="cumulus", help="cumulus, towering_cumulus or cumulonimbus")
+    m.add_argument("--seed", type=int, default=0, help="random seed (integer)")
+    m.add_argument("--balls", type=int, default=None, help="target number of balls")
+    m.add_argument("--levels", type=int, default=None, help="fractal growth levels")
+    m.add_argument("--flat-bottom", type=float, default=None, help="0..1, how strongly spawning is suppressed on downward faces")
+    m.add_argument("-o", "--output", default="cloud.toml", help="output scene TOML")
+    m.set_defaults(func=cmd_model)
+
+    f = sub.add_parser("fit", help="fit metaballs, g, albedo (and more) to a target image",
+                       description="Fit cloud parameters to a target render (EXR/PNG with known camera) or photo. "
+                                   "With no TARGET, fits the built-in synthetic target.")
+    try:
+        from cloudfit.fit.cli import add_fit_arguments
+
+        add_fit_arguments(f)
+    except ImportError:  # pragma: no cover
+        pass
+    f.set_defaults(func=cmd_fit)
+
+    g = sub.add_parser("generate", help="generate a synthetic training dataset",
+                       description="Draw scenes from a config, render them, write images, labels and AOVs, resumable.")
+    try:
+        from cloudfit.dataset import add_generate_arguments
+
+        add_generate_arguments(g)
+    except ImportError:  # pragma: no cover
+        pass
+    g.set_defaults(func=cmd_generate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except CloudfitInputError as exc:
+        print(f"cloudfit: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cloudfit: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

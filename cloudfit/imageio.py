@@ -1,0 +1,166 @@
+"""Image files: linear HDR OpenEXR (read/write, with extra AOV layers) and sRGB PNG previews.
+
+All writes are atomic: the file is written under a temporary name in the same directory and moved
+into place with ``os.replace``, so a killed job never leaves a half-written image.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+from PIL import Image
+
+from cloudfit.errors import CloudfitInputError
+
+
+def atomic_path(path: str | os.PathLike):
+    """Context manager yielding a temporary path next to ``path``; moved onto ``path`` on success."""
+    from contextlib import contextmanager
+
+    @contextmanager
+    def _cm():
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix or ".tmp", dir=target.parent)
+        os.close(fd)
+        try:
+            yield tmp
+            os.replace(tmp, target)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    return _cm()
+
+
+def check_writable(path: str | os.PathLike, what: str = "output") -> Path:
+    """Fail early, with a clear message, when ``path`` cannot be written."""
+    target = Path(path)
+    parent = target.parent if str(target.parent) else Path(".")
+    probe = parent
+    while not probe.exists():
+        probe = probe.parent
+    if not os.access(probe, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise CloudfitInputError(f"cannot write the {what} here", file=str(target),
+                                 fix="choose a path in a writable directory")
+    if target.exists() and target.is_dir() and target.suffix:
+        raise CloudfitInputError(f"the {what} path is a directory", file=str(target))
+    return target
+
+
+def write_exr(path: str | os.PathLike, rgb: np.ndarray, alpha: np.ndarray | None = None,
+              layers: dict[str, np.ndarray] | None = None) -> Path:
+    """Write linear float32 RGB (H, W, 3), optional alpha (H, W) and AOV layers.
+
+    ``layers`` maps a layer name to an (H, W) array (written as channel ``name.Y``) or an (H, W, 3)
+    array (channels ``name.R``, ``name.G``, ``name.B``)."""
+    rgb = np.ascontiguousarray(np.asarray(rgb, dtype=np.float32))
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"write_exr: rgb must be (H, W, 3), got {rgb.shape}")
+    channels: dict[str, np.ndarray] = {}
+    if alpha is not None:
+        channels["RGBA"] = np.ascontiguousarray(np.concatenate([rgb, np.asarray(alpha, np.float32)[..., None]], -1))
+    else:
+        channels["RGB"] = rgb
+    for name, arr in (layers or {}).items():
+        arr = np.asarray(arr, dtype=np.float32)
+        if arr.ndim == 2:
+            channels[f"{name}.Y"] = np.ascontiguousarray(arr)
+        elif arr.ndim == 3 and arr.shape[2] == 3:
+            for i, c in enumerate("RGB"):
+                channels[f"{name}.{c}"] = np.ascontiguousarray(arr[..., i])
+        else:
+            raise ValueError(f"write_exr: layer {name!r} must be (H, W) or (H, W, 3), got {arr.shape}")
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, channels) as f:
+            f.write(tmp)
+    return Path(path)
+
+
+def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read an EXR into float32 arrays: ``"RGB"`` (H, W, 3), ``"A"`` if present, and every other
+    layer by name ((H, W) for single channels, (H, W, 3) for name.R/G/B triples)."""
+    p = Path(path)
+    if not p.is_file():
+        raise CloudfitInputError("EXR file not found", file=str(p))
+    try:
+        with OpenEXR.File(str(p)) as f:
+            raw = {k: np.asarray(v.pixels, dtype=np.float32) for k, v in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises plain exceptions for broken files
+        raise CloudfitInputError(f"not a readable OpenEXR file ({exc})", file=str(p)) from None
+    out: dict[str, np.ndarray] = {}
+    groups: dict[str, dict[str, np.ndarray]] = {}
+    for name, arr in raw.items():
+        if name in ("RGB", "RGBA"):
+            out["RGB"] = arr[..., :3]
+            if name == "RGBA":
+                out["A"] = arr[..., 3]
+        elif name in ("R", "G", "B", "A", "Y"):
+            groups.setdefault("", {})[name] = arr
+        elif "." in name:
+            layer, ch = name.rsplit(".", 1)
+            groups.setdefault(layer, {})[ch] = arr
+        else:
+            out[name] = arr
+    for layer, chans in groups.items():
+        if all(c in chans for c in "RGB"):
+            rgb = np.stack([chans["R"], chans["G"], chans["B"]], -1)
+            out["RGB" if layer == "" else layer] = rgb
+        for c, arr in chans.items():
+            if layer == "" and c in "RGB":
+                continue
+            if layer and c in "RGB" and all(k in chans for k in "RGB"):
+                continue
+            out[c if layer == "" else (layer if c == "Y" else f"{layer}.{c}")] = arr
+    if "RGB" not in out and "Y" in out:
+        out["RGB"] = np.repeat(out["Y"][..., None], 3, -1)
+    return out
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 sRGB transfer function of linear values in [0, 1]."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    """Inverse sRGB transfer function of encoded values in [0, 1]."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+
+
+def write_png_preview(path: str | os.PathLike, rgb: np.ndarray, exposure: float = 0.0) -> Path:
+    """sRGB 8-bit preview of linear RGB scaled by 2**exposure (exposure in stops), clipped."""
+    img = linear_to_srgb(np.asarray(rgb, dtype=np.float64) * 2.0**exposure)
+    data = (img * 255.0 + 0.5).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        Image.fromarray(data).save(tmp, format="PNG")
+    return Path(path)
+
+
+def auto_exposure(rgb: np.ndarray, percentile: float = 99.0) -> float:
+    """Exposure in stops that maps the given luminance percentile to 0.9."""
+    lum = 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
+    level = float(np.percentile(lum, percentile))
+    return float(np.log2(0.9 / level)) if level > 0 else 0.0
+
+
+def read_image_linear(path: str | os.PathLike) -> np.ndarray:
+    """Any target image as linear float32 RGB (H, W, 3): EXR as stored, PNG/JPEG sRGB-decoded to [0, 1]."""
+    p = Path(path)
+    if p.suffix.lower() == ".exr":
+        return read_exr(p)["RGB"]
+    if not p.is_file():
+        raise CloudfitInputError("image file not found", file=str(p))
+    try:
+        with Image.open(p) as im:
+            arr = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+    except Exception as exc:
+        raise CloudfitInputError(f"not a readable image ({exc})", file=str(p)) from None
+    return srgb_to_linear(arr).astype(np.float32)

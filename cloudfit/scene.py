@@ -1,0 +1,306 @@
+"""Scene files (TOML): parsing with strict validation, and building the forward model's tensors.
+
+Every key, its unit and default is listed in docs/scene-format.md (generated from the dataclasses
+below by ``python -m cloudfit.scene --doc``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cloudfit.config import parse_section, section_doc, spec
+from cloudfit.errors import CloudfitInputError
+from forward.camera import PinholeCamera
+from forward.grid import DensityGrid, GridSpec
+from forward.lights import ConstantSky, Medium, Sun, direction_from_angles
+from forward.metaballs import grid_spec_for_metaballs, ray_metaball_hull, voxelize_metaballs
+from forward.phase import PHASE_MODELS
+from forward.render import MULTIPLE_SCATTERING_METHODS, RenderSettings
+
+
+@dataclass
+class DensitySection:
+    metaballs: list | None = spec("list", None, doc="inline balls: [{centre = [x, y, z], radius = r, density = d}, ...]")
+    metaballs_file: str | None = spec("path", None, doc=".npz (centres, radii, densities) or .toml with [[metaballs]]; relative to the scene file")
+    grid_file: str | None = spec("path", None, doc=".npz (density, lower, upper) or .npy (nx, ny, nz) with grid_lower/grid_upper")
+    grid_lower: list | None = spec("vec3", None, unit="km", doc="lower corner of a .npy grid")
+    grid_upper: list | None = spec("vec3", None, unit="km", doc="upper corner of a .npy grid")
+    resolution: int = spec("int", 96, min=4, max=1024, doc="voxels along the longest axis when voxelising metaballs")
+    margin_voxels: float = spec("float", 1.0, min=0.0, doc="empty voxels around the balls")
+    density_scale: float = spec("float", 1.0, min=0.0, doc="multiplies every density")
+
+
+@dataclass
+class MediumSection:
+    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, unit="km^-1", doc="extinction per unit density")
+    albedo: float = spec("float", 0.99, min=0.0, max=1.0, doc="single-scattering albedo")
+    phase: str = spec("str", "cornette_shanks", choices=PHASE_MODELS, doc="phase function of the cloud particles")
+    g: float = spec("float", 0.85, min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True, doc="asymmetry parameter (CS: the paper's g, not the mean cosine)")
+    rayleigh_fraction: float = spec("float", 0.05, min=0.0, max=1.0, doc="weight of the Rayleigh lobe (paper: 5 %)")
+
+
+@dataclass
+class SunSection:
+    elevation_deg: float | None = spec("float", None, min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
+    azimuth_deg: float | None = spec("float", None, unit="deg", doc="counter-clockwise from +x towards +y")
+    direction: list | None = spec("vec3", None, doc="unit vector towards the sun (instead of elevation/azimuth)")
+    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, unit="radiance x sr", doc="RGB irradiance normal to the beam at the cloud (atmosphere off)")
+
+
+@dataclass
+class SkySection:
+    model: str = spec("str", "constant", choices=("constant", "atmosphere"), doc="constant radiance, or the Rayleigh+Mie atmosphere")
+    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, unit="radiance", doc="constant sky radiance (model = constant)")
+    ground_radiance: list | None = spec("rgb", None, min=0.0, unit="radiance", doc="radiance from below the horizon (model = constant); default = radiance")
+    altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc="altitude of the scene's z = 0 above sea level (model = atmosphere)")
+    ground_albedo: list = spec("rgb", [0.1, 0.1, 0.1], min=0.0, max=1.0, doc="Lambertian ground albedo (model = atmosphere)")
+    sun_scale: float = spec("float", 1.0, min=0.0, doc="multiplies the atmosphere's sun and sky (model = atmosphere)")
+
+
+@dataclass
+class CameraSection:
+    position: list = spec("vec3", unit="km", doc="eye position")
+    look_at: list = spec("vec3", unit="km", doc="point the camera looks at")
+    up: list = spec("vec3", [0.0, 0.0, 1.0], doc="up vector (not parallel to the view)")
+    fov_deg: float = spec("float", 40.0, min=0.0, max=179.0, min_exclusive=True, unit="deg", doc="vertical field of view")
+    width: int = spec("int", 128, min=1, max=16384, unit="px", doc="image width")
+    height: int = spec("int", 128, min=1, max=16384, unit="px", doc="image height")
+
+
+@dataclass
+class RenderSection:
+    step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
+    multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
+    sky_elements: int = spec("int", 0, min=0, doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
+    max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
+    pattern_size: int = spec("int", 15, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
+    pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc="cumulative contribution ratio r of kept paths")
+    pattern_paths: int | None = spec("int", None, min=1, doc="n1: paths drawn at random from the kept n2 (None = all)")
+    pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
+    ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering computed on a grid this many times coarser")
+    aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
+    dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
+    device: str = spec("str", "auto", choices=("auto", "cpu", "cuda"), doc="auto = cuda when present")
+
+
+@dataclass
+class OutputSection:
+    exposure: float | None = spec("float", None, unit="stops", doc="PNG preview exposure; default: automatic")
+    aovs: bool = spec("bool", True, doc="write alpha, depth and per-component layers into the EXR")
+
+
+SECTIONS = {
+    "density": DensitySection,
+    "medium": MediumSection,
+    "sun": SunSection,
+    "sky": SkySection,
+    "camera": CameraSection,
+    "render": RenderSection,
+    "output": OutputSection,
+}
+REQUIRED_SECTIONS = ("density", "medium", "sun", "camera")
+
+
+@dataclass
+class SceneConfig:
+    density: DensitySection
+    medium: MediumSection
+    sun: SunSection
+    sky: SkySection
+    camera: CameraSection
+    render: RenderSection
+    output: OutputSection
+    base_dir: Path = Path(".")
+    source: str | None = None
+
+    def to_dict(self) -> dict:
+        out = {}
+        for name in SECTIONS:
+            sec = dataclasses.asdict(getattr(self, name))
+            out[name] = {k: v for k, v in sec.items() if v is not None}
+        return out
+
+
+def parse_scene(data: dict, file: str | None = None, base_dir: Path | None = None) -> SceneConfig:
+    """Validate a scene dictionary (as loaded from TOML)."""
+    if not isinstance(data, dict):
+        raise CloudfitInputError("a scene must be a table of sections", file=file)
+    for key in data:
+        if key not in SECTIONS:
+            raise CloudfitInputError("unknown section", file=file, key=key, fix="known sections: " + ", ".join(SECTIONS))
+    for key in REQUIRED_SECTIONS:
+        if key not in data:
+            raise CloudfitInputError("missing section", file=file, key=key, fix=f"add a [{key}] table")
+    parts = {name: parse_section(cls, data.get(name), name, file) for name, cls in SECTIONS.items()}
+    d: DensitySection = parts["density"]
+    given = [k for k in ("metaballs", "metaballs_file", "grid_file") if getattr(d, k) is not None]
+    if len(given) != 1:
+        raise CloudfitInputError("give exactly one density source", file=file, key="density",
+                                 expected="one of metaballs, metaballs_file, grid_file", got=given or None)
+    if d.metaballs is not None:
+        for i, ball in enumerate(d.metaballs):
+            _check_ball(ball, i, file)
+    s: SunSection = parts["sun"]
+    if s.direction is None and (s.elevation_deg is None or s.azimuth_deg is None):
+        raise CloudfitInputError("missing sun position", file=file, key="sun",
+                                 expected="elevation_deg and azimuth_deg, or direction", got=None)
+    if s.direction is not None and math.sqrt(sum(x * x for x in s.direction)) < 1e-9:
+        raise CloudfitInputError("zero vector", file=file, key="sun.direction", expected="a non-zero vector", got=s.direction)
+    c: CameraSection = parts["camera"]
+    if math.dist(c.position, c.look_at) < 1e-9:
+        raise CloudfitInputError("camera position equals look_at", file=file, key="camera.look_at",
+                                 expected="a point different from camera.position", got=c.look_at)
+    fwd = np.subtract(c.look_at, c.position)
+    if np.linalg.norm(np.cross(fwd, c.up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(c.up), 1e-30):
+        raise CloudfitInputError("camera up is parallel to the view direction", file=file, key="camera.up",
+                                 expected="a vector not parallel to look_at - position", got=c.up)
+    return SceneConfig(**parts, base_dir=base_dir or Path("."), source=file)
+
+
+def _check_ball(ball: Any, i: int, file: str | None) -> None:
+    where = f"density.metaballs[{i}]"
+    if not isinstance(ball, dict):
+        raise CloudfitInputError("must be a table", file=file, key=where, expected="{centre, radius, density}", got=ball)
+    for k in ball:
+        if k not in ("centre", "radius", "density"):
+            raise CloudfitInputError("unknown key", file=file, key=f"{where}.{k}", fix="known keys: centre, radius, density")
+    for k in ("centre", "radius", "density"):
+        if k not in ball:
+            raise CloudfitInputError("missing key", file=file, key=f"{where}.{k}", fix=f"add {k} to the ball")
+    from cloudfit.config import _check_value
+
+    _check_value(ball["centre"], dict(kind="vec3", min=None, max=None, min_exclusive=False, max_exclusive=False, choices=None, unit="km"), f"{where}.centre", file)
+    _check_value(ball["radius"], dict(kind="float", min=0.0, max=None, min_exclusive=True, max_exclusive=False, choices=None, unit="km"), f"{where}.radius", file)
+    _check_value(ball["density"], dict(kind="float", min=0.0, max=None, min_exclusive=False, max_exclusive=False, choices=None, unit=""), f"{where}.density", file)
+
+
+def load_scene(path: str | Path) -> SceneConfig:
+    """Read and validate a scene TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise CloudfitInputError("scene file not found", file=str(p), fix="check the path")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CloudfitInputError(f"not valid TOML ({exc})", file=str(p)) from None
+    return parse_scene(data, file=str(p), base_dir=p.parent)
+
+
+@dataclass
+class SceneTensors:
+    """Everything ``forward.render.render`` needs, as tensors."""
+
+    density: DensityGrid
+    medium: Medium
+    sun: Sun
+    sky: Any
+    camera: PinholeCamera
+    settings: RenderSettings
+    metaballs: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+    def ray_hull(self):
+        if self.metaballs is None:
+            return None
+        o, d = self.camera.generate_rays()
+        return ray_metaball_hull(o.reshape(-1, 3), d.reshape(-1, 3), self.metaballs[0], self.metaballs[1])
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise CloudfitInputError("CUDA requested but not available", key="render.device", expected="'cpu' or 'auto'", got=name)
+    return torch.device(name)
+
+
+def load_metaball_arrays(cfg: SceneConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    d = cfg.density
+    if d.metaballs is not None:
+        c = np.array([b["centre"] for b in d.metaballs], dtype=np.float64).reshape(-1, 3)
+        r = np.array([b["radius"] for b in d.metaballs], dtype=np.float64)
+        s = np.array([b["density"] for b in d.metaballs], dtype=np.float64)
+        return c, r, s
+    if d.metaballs_file is not None:
+        from cloudfit.gridio import load_metaballs
+
+        balls = load_metaballs(cfg.base_dir / d.metaballs_file)
+        return np.asarray(balls.centres), np.asarray(balls.radii), np.asarray(balls.densities)
+    return None
+
+
+def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> SceneTensors:
+    """Turn a validated config into tensors: voxelise the metaballs (or load the grid), etc."""
+    device = torch.device(device) if device is not None else resolve_device(cfg.render.device)
+    dtype = dtype or {"float32": torch.float32, "float64": torch.float64}[cfg.render.dtype]
+
+    def t(x):
+        return torch.tensor(x, dtype=dtype, device=device)
+
+    balls = load_metaball_arrays(cfg)
+    metaballs = None
+    if balls is not None:
+        centres, radii, dens = (t(a) for a in balls)
+        if centres.shape[0] == 0:
+            raise CloudfitInputError("no metaballs", file=cfg.source, key="density", expected="at least one ball", got=0)
+        dens = dens * cfg.density.density_scale
+        gspec = grid_spec_for_metaballs(centres, radii, cfg.density.resolution, cfg.density.margin_voxels)
+        grid = DensityGrid(voxelize_metaballs(centres, radii, dens, gspec), gspec)
+        metaballs = (centres, radii, dens)
+    else:
+        from cloudfit.gridio import load_density_grid
+
+        values, lower, upper = load_density_grid(cfg.base_dir / cfg.density.grid_file, cfg.density.grid_lower, cfg.density.grid_upper)
+        gspec = GridSpec(tuple(map(float, lower)), tuple(map(float, upper)), tuple(values.shape))
+        grid = DensityGrid(t(values) * cfg.density.density_scale, gspec)
+
+    m = cfg.medium
+    medium = Medium(t(m.extinction_scale), t(m.albedo), t(m.g), m.phase, t(m.rayleigh_fraction))
+    s = cfg.sun
+    if s.direction is not None:
+        sun_dir = t(s.direction)
+        sun_dir = sun_dir / sun_dir.norm()
+    else:
+        sun_dir = direction_from_angles(t(s.elevation_deg), t(s.azimuth_deg))
+    sky_cfg = cfg.sky
+    if sky_cfg.model == "constant":
+        sky = ConstantSky(t(sky_cfg.radiance), None if sky_cfg.ground_radiance is None else t(sky_cfg.ground_radiance))
+        sun = Sun(sun_dir, t(s.irradiance))
+    else:
+        from forward.atmosphere import AtmosphereSky
+
+        sky = AtmosphereSky.for_scene(sun_dir, altitude_km=sky_cfg.altitude_km, ground_albedo=t(sky_cfg.ground_albedo),
+                                      scale=sky_cfg.sun_scale)
+        sun = Sun(sun_dir, sky.sun_irradiance())
+    c = cfg.camera
+    camera = PinholeCamera(t(c.position), t(c.look_at), t(c.up), c.fov_deg, c.width, c.height)
+    r = cfg.render
+    settings = RenderSettings(step_voxels=r.step_voxels, multiple_scattering=r.multiple_scattering,
+                              sky_elements=r.sky_elements, pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
+                              pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
+                              ms_downsample=r.ms_downsample, max_order=r.max_order,
+                              aerial_perspective=r.aerial_perspective)
+    return SceneTensors(grid, medium, sun, sky, camera, settings, metaballs)
+
+
+def scene_format_markdown() -> str:
+    """The key-by-key table of docs/scene-format.md."""
+    lines = []
+    for name, cls in SECTIONS.items():
+        req = " (required)" if name in REQUIRED_SECTIONS else ""
+        lines.append(f"\n### [{name}]{req}\n")
+        lines.append("| key | type | default | unit | meaning |")
+        lines.append("|---|---|---|---|---|")
+        for key, kind, default, unit, doc in section_doc(cls):
+            lines.append(f"| `{key}` | {kind} | `{default}` | {unit} | {doc} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(scene_format_markdown())

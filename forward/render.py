@@ -1,0 +1,220 @@
+"""The differentiable renderer: density grid -> optical properties -> lighting -> scattering
+orders -> ray-marched image.
+
+First-order scattering of sunlight is evaluated exactly at every ray-march sample: the sun's
+optical depth is interpolated trilinearly from the per-voxel sweep and the phase function is taken
+at the exact angle between the sun and that pixel's ray (paper section 3.4, step 3). Higher orders
+and sky light are per-voxel radiance sources, interpolated trilinearly along the rays.
+
+    L(pixel) = sum_segments T_before (1 - exp(-sigma ds)) [J_sun1 + J_higher + J_sky]
+               + T_cloud L_sky(ray direction)
+
+with J_sun1 = albedo p(sun . ray) exp(-tau_sun) E_sun (radiance units).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from forward.camera import PinholeCamera
+from forward.grid import DensityGrid, GridSpec, sample_grid
+from forward.lights import ConstantSky, Medium, Sun, constant_sky_radiance
+from forward.phase import phase_function
+from forward.raymarch import composite, ray_box_interval, ray_samples
+from forward.transmittance import optical_depth_towards
+
+MULTIPLE_SCATTERING_METHODS = ("none", "reference_pattern", "reference_pattern+diffusion", "diffusion", "auto")
+
+
+@dataclass
+class RenderSettings:
+    """Typed render options.
+
+    step_voxels: ray-march segment length in units of the smallest voxel edge.
+    multiple_scattering: how orders >= 2 are computed (see ``forward.orders``); "none" = single
+        scattering only.
+    sky_elements: number K of sky elements for sky light on the cloud (paper eq. 7); 0 = off.
+    max_orders / pattern options are read by ``forward.orders``.
+    """
+
+    step_voxels: float = 0.5
+    multiple_scattering: str = "none"
+    sky_elements: int = 0
+    pattern_size: int = 15
+    pattern_ratio: float = 0.8
+    pattern_paths: int | None = None  # n1 of the paper's stochastic selection; None = all kept paths
+    pattern_seed: int = 0
+    ms_downsample: int = 2
+    max_order: int = 3
+    aerial_perspective: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.step_voxels > 0:
+            raise ValueError(f"render.step_voxels must be > 0, got {self.step_voxels}")
+        if self.multiple_scattering not in MULTIPLE_SCATTERING_METHODS:
+            raise ValueError(f"render.multiple_scattering must be one of {MULTIPLE_SCATTERING_METHODS}, "
+                             f"got {self.multiple_scattering!r}")
+        if self.sky_elements < 0:
+            raise ValueError(f"render.sky_elements must be >= 0, got {self.sky_elements}")
+
+
+@dataclass
+class RenderResult:
+    """Image (H, W, 3) linear radiance, transmittance (H, W) of the cloud along each pixel's ray,
+    alpha = 1 - transmittance, depth (H, W) km (expected distance to the scattering events, 0 where
+    empty), ``components`` per light path ((H, W, 3) each), ``timings`` seconds per stage and
+    ``info`` (e.g. what the multiple-scattering method chose)."""
+
+    radiance: torch.Tensor
+    transmittance: torch.Tensor
+    depth: torch.Tensor
+    components: dict[str, torch.Tensor] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    info: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return 1.0 - self.transmittance
+
+
+def extinction_field(density: DensityGrid, medium: Medium) -> torch.Tensor:
+    """Extinction coefficient (km^-1) at voxel centres: extinction_scale x density, (nx, ny, nz)."""
+    return torch.as_tensor(medium.extinction_scale, dtype=density.values.dtype,
+                           device=density.values.device) * density.values
+
+
+def _sky_radiance(sky, directions: torch.Tensor) -> torch.Tensor:
+    if isinstance(sky, ConstantSky):
+        return constant_sky_radiance(sky, directions)
+    return sky.radiance(directions)
+
+
+def render(
+    density: DensityGrid,
+    medium: Medium,
+    sun: Sun,
+    sky,
+    camera: PinholeCamera,
+    settings: RenderSettings | None = None,
+    ray_hull: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> RenderResult:
+    """Render the cloud seen by ``camera``.
+
+    Args:
+        density: density grid (dimensionless) with its world bounds.
+        medium: optical properties; extinction = medium.extinction_scale x density (km^-1).
+        sun: direction towards the sun (3,) and irradiance at the cloud (3,).
+        sky: a ``ConstantSky`` or an object with ``radiance(directions) -> (..., 3)`` (e.g. the
+            atmosphere's sky, which may also provide ``aerial_perspective``).
+        camera: the pinhole camera.
+        settings: render options.
+        ray_hull: optional per-ray (t_near, t_far) (H*W,) to skip empty space (e.g. from the
+            metaballs' bounding spheres, ``forward.metaballs.ray_metaball_hull``).
+    """
+    settings = settings or RenderSettings()
+    timings: dict[str, float] = {}
+    info: dict[str, object] = {}
+    spec = density.spec
+    dtype, device = density.values.dtype, density.values.device
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - clock
+        clock = now
+
+    sun_dir = sun.direction.to(dtype) / sun.direction.to(dtype).norm()
+    irradiance = sun.irradiance.to(dtype)
+    albedo = torch.as_tensor(medium.albedo, dtype=dtype, device=device)
+
+    # optical properties
+    extinction = extinction_field(density, medium)
+    lap("optical_properties")
+
+    # lighting: sun optical depth at every voxel
+    tau_sun = optical_depth_towards(extinction, spec, sun_dir)
+    lap("sun_transmittance")
+
+    channels = [extinction, tau_sun]
+    names = ["extinction", "tau_sun"]
+
+    # scattering orders >= 2 (per unit sun irradiance), computed on the grid
+    if settings.multiple_scattering != "none":
+        from forward.orders import higher_order_source
+
+        higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings)
+        info.update(ms_info)
+        channels.append(higher)
+        names.append("higher")
+        lap("multiple_scattering")
+
+    # sky light on the cloud (paper eq. 7), an RGB source per voxel
+    if settings.sky_elements > 0:
+        from forward.sky_light import sky_light_source
+
+        sky_src = sky_light_source(extinction, spec, medium, sky, camera, settings.sky_elements)
+        channels.extend(list(sky_src))
+        names.extend(["sky_r", "sky_g", "sky_b"])
+        lap("sky_light")
+
+    voxel_data = torch.stack(channels, 0)
+
+    # camera rays
+    origins, directions = camera.generate_rays()
+    origins = origins.reshape(-1, 3).to(dtype)
+    directions = directions.reshape(-1, 3).to(dtype)
+    t_near, t_far = ray_box_interval(origins, directions, spec)
+    if ray_hull is not None:
+        t_near = torch.maximum(t_near, ray_hull[0].to(dtype))
+        t_far = torch.minimum(t_far, ray_hull[1].to(dtype))
+    step = settings.step_voxels * min(spec.spacing)
+    samples = ray_samples(origins, directions, t_near, t_far, step)
+    lap("rays")
+
+    # per-sample values
+    values = sample_grid(voxel_data, spec, samples.points)  # (S, C)
+    sigma = values[:, 0].clamp_min(0.0)
+    ray_dir = directions[samples.ray_index]
+    cos_sun = (ray_dir * sun_dir).sum(-1)
+    phase = phase_function(cos_sun, medium.g, medium.phase_model, medium.rayleigh_fraction)
+    single = albedo * phase * torch.exp(-values[:, 1].clamp_min(0.0))  # per unit irradiance
+    sources = [single[:, None] * irradiance]
+    comp_names = ["sun_single"]
+    if "higher" in names:
+        sources.append(values[:, names.index("higher"), None].clamp_min(0.0) * irradiance)
+        comp_names.append("sun_multiple")
+    if "sky_r" in names:
+        k = names.index("sky_r")
+        sources.append(values[:, k : k + 3].clamp_min(0.0))
+        comp_names.append("sky_light")
+    source = torch.cat(sources, 1)  # (S, 3 * n_components)
+    radiance_parts, transmittance, weight = composite(samples, sigma * samples.length, source)
+    lap("ray_march")
+
+    R = origins.shape[0]
+    H, W = camera.height, camera.width
+    components = {name: radiance_parts[:, 3 * i : 3 * i + 3].reshape(H, W, 3) for i, name in enumerate(comp_names)}
+    scattered = sum(components.values())
+    depth_num = torch.zeros(R, dtype=dtype, device=device).index_add(0, samples.ray_index, weight * samples.t_mid)
+    alpha = 1.0 - transmittance
+    depth = torch.where(alpha > 1e-6, depth_num / torch.where(alpha > 1e-6, alpha, torch.ones_like(alpha)),
+                        torch.zeros_like(alpha))
+    background = _sky_radiance(sky, directions).reshape(H, W, 3)
+    T_img = transmittance.reshape(H, W)
+    depth_img = depth.reshape(H, W)
+    if settings.aerial_perspective and hasattr(sky, "aerial_perspective"):
+        # eq. 3: cloud light dimmed by the air in front of it plus the air's own in-scatter; the sky
+        # behind the cloud is what the eye sees of the sky, so background pixels are the sky itself.
+        air_t, air_in = sky.aerial_perspective(origins.reshape(H, W, 3), directions.reshape(H, W, 3), depth_img)
+        image = background * T_img[..., None] + (1.0 - T_img[..., None]) * air_in + air_t * scattered
+        components = {k: air_t * v for k, v in components.items()}
+        components["air_inscatter"] = (1.0 - T_img[..., None]) * air_in
+    else:
+        image = scattered + background * T_img[..., None]
+    components["background"] = background * T_img[..., None]
+    lap("composite")
+    return RenderResult(image, T_img, depth_img, components, timings, info)

@@ -1,0 +1,78 @@
+"""A uniform slab rendered with the ray marcher equals the analytic plane-parallel single-scattering
+solution (per unit irradiance) and exp(-tau/mu) transmittance, at interior pixels."""
+
+import math
+
+import pytest
+import torch
+
+from forward.camera import PinholeCamera
+from forward.grid import DensityGrid, GridSpec
+from forward.lights import ConstantSky, Medium, Sun
+from forward.phase import phase_function
+from forward.render import RenderSettings, render
+
+THICK = 1.0  # km
+HALF = 12.0  # km lateral half width
+
+
+def slab_scene(tau, dtype=torch.float64):
+    nz_slab, pad = 32, 1
+    nz = nz_slab + 2 * pad
+    h = THICK / nz_slab
+    spec = GridSpec((-HALF, -HALF, -pad * h), (HALF, HALF, THICK + pad * h), (48, 48, nz))
+    values = torch.zeros(spec.shape, dtype=dtype)
+    values[:, :, pad : pad + nz_slab] = 1.0  # edges at voxel faces: the trilinear ramp keeps tau exact
+    return DensityGrid(values, spec), Medium(tau / THICK, 0.9, 0.7, "henyey_greenstein", 0.0)
+
+
+def analytic(tau, omega, p, mu0, mu, reflect):
+    if reflect:
+        return omega * p * mu0 / (mu0 + mu) * (1 - torch.exp(-tau * (1 / mu0 + 1 / mu)))
+    same = (mu - mu0).abs() < 1e-9
+    diff = omega * p * mu0 / torch.where(same, torch.ones_like(mu), mu0 - mu) * (torch.exp(-tau / mu0) - torch.exp(-tau / mu))
+    return torch.where(same, omega * p * tau / mu0 * torch.exp(-tau / mu0), diff)
+
+
+@pytest.mark.parametrize("sun_zenith", [0.0, 60.0])
+@pytest.mark.parametrize("view_zenith", [20.0, 50.0])
+@pytest.mark.parametrize("reflect", [True, False])
+def test_slab_single_scattering(sun_zenith, view_zenith, reflect):
+    tau = 1.0
+    grid, medium = slab_scene(tau)
+    sz = math.radians(sun_zenith)
+    sun_dir = torch.tensor([math.sin(sz), 0.0, math.cos(sz)], dtype=torch.float64)
+    vz = math.radians(view_zenith)
+    dist = 3.0
+    target = torch.tensor([0.0, 0.0, 0.5 * THICK], dtype=torch.float64)
+    # camera above the slab (reflection) or below it (transmission), looking along -y-ish azimuth
+    side = 1.0 if reflect else -1.0
+    pos = target + dist * torch.tensor([0.0, -math.sin(vz), side * math.cos(vz)], dtype=torch.float64)
+    cam = PinholeCamera(pos, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 12.0, 9, 9)
+    sun = Sun(sun_dir, torch.ones(3, dtype=torch.float64))
+    sky = ConstantSky(torch.zeros(3, dtype=torch.float64))
+    res = render(grid, medium, sun, sky, cam, RenderSettings(step_voxels=0.25))
+    _, d = cam.generate_rays()
+    mu = -side * d[..., 2]
+    mu0 = math.cos(sz)
+    cos_theta = (d * sun_dir).sum(-1)  # light arrives along -sun_dir, leaves along -d
+    p = phase_function(cos_theta, 0.7, "henyey_greenstein", 0.0)
+    expected = analytic(tau, 0.9, p, torch.tensor(mu0, dtype=torch.float64), mu, reflect)
+    got = res.radiance[..., 0]
+    inner = (slice(2, 7), slice(2, 7))
+    rel = ((got - expected).abs() / expected)[inner]
+    print(f"slab max rel err {float(rel.max()):.5f}")
+    assert float(rel.max()) < 0.01, f"max relative error {float(rel.max()):.4f}"
+    t_expected = torch.exp(-tau / mu)
+    assert float(((res.transmittance - t_expected).abs() / t_expected)[inner].max()) < 0.01
+
+
+def test_background_is_sky_through_transmittance():
+    grid, medium = slab_scene(2.0)
+    cam = PinholeCamera(torch.tensor([0.0, 0.0, 4.0], dtype=torch.float64), torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64),
+                        torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), 10.0, 5, 5)
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.4], dtype=torch.float64))
+    sun = Sun(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    res = render(grid, medium, sun, sky, cam)
+    assert torch.allclose(res.components["background"], sky.radiance * res.transmittance[..., None])
+    assert torch.allclose(res.transmittance[2, 2], torch.exp(torch.tensor(-2.0, dtype=torch.float64)), rtol=1e-3)
