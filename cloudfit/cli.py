@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except CloudfitInputError as exc:
+    except (CloudfitInputError, OSError) as exc:
         print(f"cloudfit: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

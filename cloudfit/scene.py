@@ -80,7 +80,7 @@ class RenderSection:
     multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
     sky_elements: int = spec("int", 0, min=0, doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
     max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
-    pattern_size: int = spec("int", 15, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
+    pattern_size: int = spec("int", 11, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
     pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc="cumulative contribution ratio r of kept paths")
     pattern_paths: int | None = spec("int", None, min=1, doc="n1: paths drawn at random from the kept n2 (None = all)")
     pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
@@ -230,7 +230,14 @@ def load_metaball_arrays(cfg: SceneConfig) -> tuple[np.ndarray, np.ndarray, np.n
     if d.metaballs_file is not None:
         from cloudfit.gridio import load_metaballs
 
-        balls = load_metaballs(cfg.base_dir / d.metaballs_file)
+        path = cfg.base_dir / d.metaballs_file
+        try:
+            balls = load_metaballs(path)
+        except CloudfitInputError:
+            raise
+        except (OSError, ValueError) as exc:
+            raise CloudfitInputError(f"cannot use the metaball file ({exc})", file=cfg.source, key="density.metaballs_file",
+                                     fix=f"check {path}") from None
         return np.asarray(balls.centres), np.asarray(balls.radii), np.asarray(balls.densities)
     return None
 
@@ -256,7 +263,14 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
     else:
         from cloudfit.gridio import load_density_grid
 
-        values, lower, upper = load_density_grid(cfg.base_dir / cfg.density.grid_file, cfg.density.grid_lower, cfg.density.grid_upper)
+        path = cfg.base_dir / cfg.density.grid_file
+        try:
+            values, lower, upper = load_density_grid(path, cfg.density.grid_lower, cfg.density.grid_upper)
+        except CloudfitInputError:
+            raise
+        except (OSError, ValueError) as exc:
+            raise CloudfitInputError(f"cannot use the density grid ({exc})", file=cfg.source, key="density.grid_file",
+                                     fix=f"check {path}") from None
         gspec = GridSpec(tuple(map(float, lower)), tuple(map(float, upper)), tuple(values.shape))
         grid = DensityGrid(t(values) * cfg.density.density_scale, gspec)
 

@@ -99,10 +99,17 @@ def cornette_shanks_g_from_mean_cosine(mean_cosine: float, iterations: int = 60)
     return 0.5 * (lo + hi)
 
 
-def mean_cosine(model: str, g: float, rayleigh_fraction: float = 0.0) -> float:
-    """Mean cosine of ``phase_function(model, g, rayleigh_fraction)`` (Rayleigh's is 0)."""
-    lobe = {"cornette_shanks": cornette_shanks_mean_cosine(g), "henyey_greenstein": g,
-            "rayleigh": 0.0, "isotropic": 0.0}[model]
+def mean_cosine(model: str, g, rayleigh_fraction=0.0):
+    """Mean cosine of ``phase_function(model, g, rayleigh_fraction)`` (Rayleigh's is 0); floats or
+    tensors (differentiable)."""
+    if model == "cornette_shanks":
+        lobe = cornette_shanks_mean_cosine(g)
+    elif model == "henyey_greenstein":
+        lobe = g
+    elif model in ("rayleigh", "isotropic"):
+        lobe = 0.0 * g
+    else:
+        raise ValueError(f"unknown phase model {model!r}; expected one of {PHASE_MODELS}")
     return (1.0 - rayleigh_fraction) * lobe
 
 

@@ -43,7 +43,7 @@ class RenderSettings:
     step_voxels: float = 0.5
     multiple_scattering: str = "none"
     sky_elements: int = 0
-    pattern_size: int = 15
+    pattern_size: int = 11
     pattern_ratio: float = 0.8
     pattern_paths: int | None = None  # n1 of the paper's stochastic selection; None = all kept paths
     pattern_seed: int = 0
@@ -148,8 +148,9 @@ def render(
 
         higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings)
         info.update(ms_info)
-        channels.append(higher)
-        names.append("higher")
+        for name, field in higher.items():
+            channels.append(field)
+            names.append(name)
         lap("multiple_scattering")
 
     # sky light on the cloud (paper eq. 7), an RGB source per voxel
@@ -184,9 +185,10 @@ def render(
     single = albedo * phase * torch.exp(-values[:, 1].clamp_min(0.0))  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
-    if "higher" in names:
-        sources.append(values[:, names.index("higher"), None].clamp_min(0.0) * irradiance)
-        comp_names.append("sun_multiple")
+    for k, name in enumerate(names):
+        if name.startswith("sun_"):
+            sources.append(values[:, k, None].clamp_min(0.0) * irradiance)
+            comp_names.append(name)
     if "sky_r" in names:
         k = names.index("sky_r")
         sources.append(values[:, k : k + 3].clamp_min(0.0))

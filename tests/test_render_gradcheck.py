@@ -45,3 +45,29 @@ def test_gradcheck_whole_render():
         return _image(c, r, d, spec, cam, ext, albedo, g, sun_dir / sun_dir.norm())
 
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-4)
+
+
+import pytest
+
+
+@pytest.mark.parametrize("method", ["reference_pattern", "diffusion", "reference_pattern+diffusion"])
+def test_gradcheck_multiple_scattering(method):
+    c, r, d, spec, cam = _scene()
+    settings = RenderSettings(step_voxels=0.7, multiple_scattering=method, pattern_size=5, pattern_ratio=0.9,
+                              ms_downsample=1)
+    inputs = (
+        c.clone().requires_grad_(),
+        torch.tensor(6.0, dtype=D, requires_grad=True),
+        torch.tensor(0.95, dtype=D, requires_grad=True),
+        torch.tensor(0.7, dtype=D, requires_grad=True),
+        torch.tensor([0.4, -0.5, 0.77], dtype=D, requires_grad=True),
+    )
+
+    def fn(c, ext, albedo, g, sun_dir):
+        grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+        med = Medium(ext, albedo, g, "cornette_shanks", 0.05)
+        sun = Sun(sun_dir / sun_dir.norm(), torch.ones(3, dtype=D))
+        out = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam, settings)
+        return sum(v for k, v in out.components.items() if k.startswith("sun_") and k != "sun_single")
+
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-3)
