@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "RGB, alpha = 1 - transmittance and AOV layers (depth in km, per light path "
                                    "radiance), plus an sRGB PNG preview next to it.")
     r.add_argument("scene", nargs="?", help="scene TOML file (see docs/scene-format.md)")
-    r.add_argument("--preset", choices=["cumulus"], help="render a built-in scene instead of a file")
+    r.add_argument("--preset", choices=["cumulus", "fractal_cumulus"], help="render a built-in scene instead of a file")
     r.add_argument("-o", "--output", default="render.exr", help="output .exr path (default: render.exr)")
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a scene key, value in TOML syntax (repeatable), e.g. --set render.multiple_scattering='\"auto\"'")

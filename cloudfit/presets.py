@@ -47,8 +47,31 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def _fractal_cumulus() -> dict:
+    """The paper-sized cumulus: 338 balls grown by the fractal method (seed 3), same lighting."""
+    from cloudfit.modelling import grow_cloud
+
+    balls = grow_cloud("cumulus", seed=3)
+    scene = copy.deepcopy(PRESETS["cumulus"])
+    scene["density"]["metaballs"] = [
+        dict(centre=[float(x) for x in c], radius=float(r), density=float(d))
+        for c, r, d in zip(balls.centres, balls.radii, balls.densities)
+    ]
+    lo, hi = balls.bounds()
+    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
+    scene["camera"]["look_at"] = mid
+    scene["camera"]["position"] = [mid[0], mid[1] - 6.0, mid[2] - 0.3]
+    return scene
+
+
+PRESET_NAMES = ("cumulus", "fractal_cumulus")
+
+
 def preset(name: str) -> dict:
-    """A deep copy of a built-in scene dictionary."""
+    """A deep copy of a built-in scene dictionary: ``cumulus`` (24 hand-placed balls) or
+    ``fractal_cumulus`` (338 balls grown by the paper's fractal method)."""
+    if name == "fractal_cumulus":
+        return _fractal_cumulus()
     if name not in PRESETS:
-        raise CloudfitInputError("unknown preset", key="--preset", expected=" or ".join(PRESETS), got=name)
+        raise CloudfitInputError("unknown preset", key="--preset", expected=" or ".join(PRESET_NAMES), got=name)
     return copy.deepcopy(PRESETS[name])

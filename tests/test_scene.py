@@ -109,3 +109,16 @@ def test_preset_is_valid_and_sun_is_above_horizon():
     st = build_scene(cfg, device="cpu")
     assert st.metaballs[0].shape[0] >= 20
     assert float(st.sun.direction[2]) > 0
+
+
+def test_scene_format_doc_lists_every_key():
+    import dataclasses
+    from pathlib import Path
+
+    from cloudfit.scene import SECTIONS
+
+    doc = (Path(__file__).parent.parent / "docs" / "scene-format.md").read_text()
+    for name, cls in SECTIONS.items():
+        assert f"### [{name}]" in doc
+        for f in dataclasses.fields(cls):
+            assert f"| `{f.name}` |" in doc, f"docs/scene-format.md lacks {name}.{f.name}"
