@@ -102,6 +102,13 @@ def cmd_sky(args) -> int:
 
     check_writable(args.output, "sky EXR")
     t = time.perf_counter()
+    for name, value, lo, hi in (("--width", args.width, 8, 16384), ("--height", args.height, 4, 8192)):
+        if not lo <= value <= hi:
+            raise CloudfitInputError("out of range", key=name, expected=f"{lo}..{hi}", got=value)
+    if not -90 <= args.sun_elevation <= 90:
+        raise CloudfitInputError("out of range", key="--sun-elevation", expected="-90..90 degrees", got=args.sun_elevation)
+    if not 0 <= args.ground_albedo <= 1:
+        raise CloudfitInputError("out of range", key="--ground-albedo", expected="0..1", got=args.ground_albedo)
     path = export_sky(args.output, args.sun_elevation, args.sun_azimuth, width=args.width, height=args.height,
                       altitude_km=args.altitude, ground_albedo=args.ground_albedo)
     print(f"wrote {path} in {time.perf_counter() - t:.2f} s")

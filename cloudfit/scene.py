@@ -60,7 +60,7 @@ class SkySection:
     radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, unit="radiance", doc="constant sky radiance (model = constant)")
     ground_radiance: list | None = spec("rgb", None, min=0.0, unit="radiance", doc="radiance from below the horizon (model = constant); default = radiance")
     altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc="altitude of the scene's z = 0 above sea level (model = atmosphere)")
-    ground_albedo: list = spec("rgb", [0.1, 0.1, 0.1], min=0.0, max=1.0, doc="Lambertian ground albedo (model = atmosphere)")
+    ground_albedo: float = spec("float", 0.1, min=0.0, max=1.0, doc="Lambertian ground albedo, grey (model = atmosphere)")
     sun_scale: float = spec("float", 1.0, min=0.0, doc="multiplies the atmosphere's sun and sky (model = atmosphere)")
 
 
@@ -287,10 +287,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
         sky = ConstantSky(t(sky_cfg.radiance), None if sky_cfg.ground_radiance is None else t(sky_cfg.ground_radiance))
         sun = Sun(sun_dir, t(s.irradiance))
     else:
-        from forward.atmosphere import AtmosphereSky
-
-        sky = AtmosphereSky.for_scene(sun_dir, altitude_km=sky_cfg.altitude_km, ground_albedo=t(sky_cfg.ground_albedo),
-                                      scale=sky_cfg.sun_scale)
+        sky = atmosphere_sky(sun_dir, grid.spec, sky_cfg.altitude_km, sky_cfg.ground_albedo, sky_cfg.sun_scale)
         sun = Sun(sun_dir, sky.sun_irradiance())
     c = cfg.camera
     camera = PinholeCamera(t(c.position), t(c.look_at), t(c.up), c.fov_deg, c.width, c.height)
@@ -301,6 +298,39 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
                               ms_downsample=r.ms_downsample, max_order=r.max_order,
                               aerial_perspective=r.aerial_perspective)
     return SceneTensors(grid, medium, sun, sky, camera, settings, metaballs)
+
+
+class ScaledSky:
+    """An atmosphere sky whose sun and sky are both multiplied by ``scale`` (exposure-like)."""
+
+    def __init__(self, sky, scale: float):
+        self.sky, self.scale = sky, float(scale)
+        self.sun_direction = sky.sun_direction
+
+    def radiance(self, directions):
+        return self.scale * self.sky.radiance(directions)
+
+    def sun_irradiance(self):
+        return self.scale * self.sky.sun_irradiance()
+
+    def aerial_perspective(self, eye, directions, distances_km):
+        t, inscatter = self.sky.aerial_perspective(eye, directions, distances_km)
+        return t, self.scale * inscatter
+
+
+def atmosphere_sky(sun_direction, spec: GridSpec, altitude_km: float, ground_albedo, scale: float = 1.0):
+    """The Rayleigh + Mie sky seen from the cloud's centre, the scene's z = 0 lying at ``altitude_km``."""
+    import dataclasses as _dc
+
+    from forward.atmosphere import AtmosphereSky, default_atmosphere
+
+    atmosphere = default_atmosphere()
+    if atmosphere.altitude_offset_km != altitude_km:
+        atmosphere = _dc.replace(atmosphere, altitude_offset_km=float(altitude_km))
+    cloud_z = 0.5 * (spec.lower[2] + spec.upper[2])
+    albedo = torch.as_tensor(float(ground_albedo), dtype=sun_direction.dtype, device=sun_direction.device)
+    sky = AtmosphereSky(sun_direction, altitude_km=cloud_z + altitude_km, ground_albedo=albedo, atmosphere=atmosphere)
+    return sky if scale == 1.0 else ScaledSky(sky, scale)
 
 
 def scene_format_markdown() -> str:

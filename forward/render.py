@@ -89,7 +89,7 @@ def extinction_field(density: DensityGrid, medium: Medium) -> torch.Tensor:
 def _sky_radiance(sky, directions: torch.Tensor) -> torch.Tensor:
     if isinstance(sky, ConstantSky):
         return constant_sky_radiance(sky, directions)
-    return sky.radiance(directions)
+    return sky.radiance(directions).to(directions.dtype)
 
 
 def render(
