@@ -3,17 +3,23 @@ paper's truncation at 3rd order leaves out in optically thick clouds.
 
 Diffuse fluence phi (per unit sun irradiance) obeys
 
-    -div(D grad phi) + sigma_a phi = Q - div(3 D Q1),      D = 1 / (3 sigma_tr)
+    -div(D grad phi) + sigma_a phi = Q,      D = 1 / (3 sigma_tr)
 
-with Q = albedo * sigma * T_sun (light scattered out of the sun's beam, km^-1), the forward-peaked part
-of that source Q1 = g_m * Q * (-sun_direction) (g_m the phase function's mean cosine), sigma_a =
-sigma (1 - albedo) and the transport coefficient sigma_tr = sigma (1 - albedo g_m) (similarity
-relation). The grid's faces are absorbing (phi = 0 just outside), and D is capped where there is no
-cloud, so light that reaches clear air leaves. The radiance source towards the camera (ray r) is then
+with the similarity-scaled source Q = albedo (1 - g_m) sigma T_sun^(1 - albedo g_m) (the forward-
+peaked part of each scattering, a fraction g_m, is kept in the sun's beam, which then decays with
+sigma_tr only; g_m is the phase function's mean cosine), sigma_a = sigma (1 - albedo) and the
+transport coefficient sigma_tr = sigma (1 - albedo g_m). The forward-peaked first moment of the source
+(a -div(3 D g_m Q s) term) is left out: we measured it to blow up where the cloud is thin in
+transport optical depth (D of the order of the cloud size). Clear-air cells (optical depth per cell < 1e-3) hold phi = 0, and every face between
+cloud and clear air (or the grid's outside) carries the Marshak vacuum condition (no diffuse light
+comes back in: outgoing flux = phi / 2 at the face). The radiance source towards the camera (ray r) is then
 
-    J_ms = albedo / (4 pi) * (phi - 3 g_m F . r),   F = -D grad phi + 3 D Q1,
+    J_ms = albedo / (4 pi) * (phi - 3 g_m F . r),   F = -D grad phi,
 
-clamped at 0. The linear system is symmetric positive definite and solved by Jacobi-preconditioned
+clamped at 0. Measured against the Monte Carlo reference on slabs (albedo 0.99, HG 0.85, sun at 60
+degrees; docs/multiple-scattering.md): orders >= 2 within ~5-35 % at tau = 30, 1.6-2.2x too bright in
+reflection at tau = 10, and far off at tau = 2 (too bright in reflection, 4x too dark in forward
+transmission), where diffusion does not hold. The linear system is symmetric positive definite and solved by Jacobi-preconditioned
 conjugate gradients; gradients use the adjoint solve (one more CG solve), not unrolled iterations.
 """
 
@@ -25,52 +31,56 @@ import torch
 import torch.nn.functional as F
 
 
-def _face_coeff(D: torch.Tensor, axis: int) -> torch.Tensor:
-    """Harmonic mean of D across the faces along ``axis``, including the boundary faces (where the
-    outside ghost value is 0 and the face coefficient is the cell's own D doubled: the distance to the
-    ghost point at the face is half a cell)."""
+def _pad_axis(x: torch.Tensor, axis: int) -> torch.Tensor:
     pad = [0, 0] * 3
     pad[2 * (2 - axis)] = 1
     pad[2 * (2 - axis) + 1] = 1
-    Dp = F.pad(D, pad)  # zero outside
-    a = Dp.narrow(axis, 0, D.shape[axis] + 1)
-    b = Dp.narrow(axis, 1, D.shape[axis] + 1)
-    interior = 2 * a * b / (a + b).clamp_min(1e-30)
-    boundary = 2 * (a + b)  # one of a, b is 0 there
-    is_boundary = torch.zeros(D.shape[axis] + 1, dtype=torch.bool, device=D.device)
-    is_boundary[0] = is_boundary[-1] = True
-    shape = [1, 1, 1]
-    shape[axis] = -1
-    return torch.where(is_boundary.reshape(shape), boundary, interior)
+    return F.pad(x, pad)
 
 
-def apply_operator(D: torch.Tensor, sigma_a: torch.Tensor, phi: torch.Tensor, spacing) -> torch.Tensor:
-    """(A phi) = -div(D grad phi) + sigma_a phi with phi = 0 outside the grid, on (nx, ny, nz)."""
-    out = sigma_a * phi
+def _face_coeff(D: torch.Tensor, cloud: torch.Tensor, axis: int, h: float) -> torch.Tensor:
+    """Diffusion coefficient on the faces along ``axis`` (n_axis + 1 faces): the harmonic mean of D
+    between two cloud cells; the Marshak (zero incoming flux) condition between a cloud cell and clear
+    air or the grid's outside, which with the flux F = phi_face / 2 and F = D (phi_c - phi_face) /
+    (h / 2) gives F = k phi_c / h with k = 2 D h / (4 D + h); 0 between clear-air cells."""
+    Dp, cp = _pad_axis(D, axis), _pad_axis(cloud, axis)
+    n = D.shape[axis] + 1
+    a, b = Dp.narrow(axis, 0, n), Dp.narrow(axis, 1, n)
+    ca, cb = cp.narrow(axis, 0, n), cp.narrow(axis, 1, n)
+    both = ca * cb
+    one = ca + cb - 2 * both
+    d_side = a * ca + b * cb  # the cloud side's D where exactly one side is cloud
+    harmonic = 2 * a * b / (a + b).clamp_min(1e-30)
+    marshak = 2 * d_side * h / (4 * d_side + h)
+    return both * harmonic + one * marshak
+
+
+def apply_operator(D: torch.Tensor, sigma_a: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
+    """(A phi) = -div(D grad phi) + sigma_a phi on the cloud cells, with clear-air cells held at phi = 0
+    (identity rows), on (nx, ny, nz). Symmetric positive definite."""
+    phi_c = phi * cloud
+    out = cloud * sigma_a * phi_c + (1 - cloud) * phi
     for axis in range(3):
         h = spacing[axis]
-        Df = _face_coeff(D, axis)
-        pad = [0, 0] * 3
-        pad[2 * (2 - axis)] = 1
-        pad[2 * (2 - axis) + 1] = 1
-        pp = F.pad(phi, pad)
-        grad = (pp.narrow(axis, 1, phi.shape[axis] + 1) - pp.narrow(axis, 0, phi.shape[axis] + 1)) / h
-        flux = -Df * grad
-        out = out + (flux.narrow(axis, 1, phi.shape[axis]) - flux.narrow(axis, 0, phi.shape[axis])) / h
+        k = _face_coeff(D, cloud, axis, h)
+        pp = _pad_axis(phi_c, axis)
+        n = phi.shape[axis] + 1
+        flux = -k * (pp.narrow(axis, 1, n) - pp.narrow(axis, 0, n)) / h
+        out = out + cloud * (flux.narrow(axis, 1, phi.shape[axis]) - flux.narrow(axis, 0, phi.shape[axis])) / h
     return out
 
 
-def _diagonal(D: torch.Tensor, sigma_a: torch.Tensor, spacing) -> torch.Tensor:
+def _diagonal(D: torch.Tensor, sigma_a: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
     diag = sigma_a.clone()
     for axis in range(3):
-        Df = _face_coeff(D, axis)
-        diag = diag + (Df.narrow(axis, 1, D.shape[axis]) + Df.narrow(axis, 0, D.shape[axis])) / spacing[axis] ** 2
-    return diag
+        k = _face_coeff(D, cloud, axis, spacing[axis])
+        diag = diag + (k.narrow(axis, 1, D.shape[axis]) + k.narrow(axis, 0, D.shape[axis])) / spacing[axis] ** 2
+    return cloud * diag + (1 - cloud)
 
 
-def conjugate_gradient(D, sigma_a, b, spacing, max_iter=400, tol=1e-6):
+def conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
     """Jacobi-preconditioned CG for A x = b; returns (x, iterations, relative residual)."""
-    inv_diag = 1.0 / _diagonal(D, sigma_a, spacing)
+    inv_diag = 1.0 / _diagonal(D, sigma_a, spacing, cloud)
     x = torch.zeros_like(b)
     r = b.clone()
     z = inv_diag * r
@@ -79,7 +89,7 @@ def conjugate_gradient(D, sigma_a, b, spacing, max_iter=400, tol=1e-6):
     b_norm = b.norm().clamp_min(1e-30)
     it = 0
     for it in range(1, max_iter + 1):
-        Ap = apply_operator(D, sigma_a, p, spacing)
+        Ap = apply_operator(D, sigma_a, p, spacing, cloud)
         alpha = rz / (p * Ap).sum().clamp_min(1e-30)
         x = x + alpha * p
         r = r - alpha * Ap
@@ -94,10 +104,10 @@ def conjugate_gradient(D, sigma_a, b, spacing, max_iter=400, tol=1e-6):
 
 class _Solve(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, D, sigma_a, b, spacing, max_iter, tol):
+    def forward(ctx, D, sigma_a, b, spacing, cloud, max_iter, tol):
         with torch.no_grad():
-            x, it, res = conjugate_gradient(D, sigma_a, b, spacing, max_iter, tol)
-        ctx.save_for_backward(D, sigma_a, x)
+            x, it, res = conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter, tol)
+        ctx.save_for_backward(D, sigma_a, x, cloud)
         ctx.spacing, ctx.max_iter, ctx.tol = spacing, max_iter, tol
         ctx.mark_non_differentiable  # noqa: B018 (documentation: x is differentiable)
         _Solve.last_info = dict(cg_iterations=it, cg_residual=res)
@@ -105,23 +115,24 @@ class _Solve(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_x):
-        D, sigma_a, x = ctx.saved_tensors
+        D, sigma_a, x, cloud = ctx.saved_tensors
         with torch.no_grad():
-            lam, _, _ = conjugate_gradient(D, sigma_a, grad_x, ctx.spacing, ctx.max_iter, ctx.tol)
+            lam, _, _ = conjugate_gradient(D, sigma_a, grad_x * cloud, ctx.spacing, cloud, ctx.max_iter, ctx.tol)
         with torch.enable_grad():
             D_ = D.detach().requires_grad_(True)
             s_ = sigma_a.detach().requires_grad_(True)
-            form = (lam * apply_operator(D_, s_, x.detach(), ctx.spacing)).sum()
+            form = (lam * apply_operator(D_, s_, x.detach(), ctx.spacing, cloud)).sum()
             gD, gs = torch.autograd.grad(form, (D_, s_))
-        return -gD, -gs, lam, None, None, None
+        return -gD, -gs, lam, None, None, None, None
 
 
 _Solve.last_info = {}
 
 
-def solve_diffusion(D, sigma_a, b, spacing, max_iter=400, tol=1e-6):
-    """x = A^-1 b, differentiable in D, sigma_a and b through the adjoint."""
-    return _Solve.apply(D, sigma_a, b, tuple(spacing), max_iter, tol)
+def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
+    """x = A^-1 b, differentiable in D, sigma_a and b through the adjoint (``cloud``: 1 on cloud
+    cells, 0 on clear air, not differentiated)."""
+    return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol)
 
 
 def diffusion_multiple_scattering(
@@ -142,24 +153,19 @@ def diffusion_multiple_scattering(
     gm = torch.as_tensor(mean_cosine, dtype=dt, device=extinction.device)
     sigma = extinction.clamp_min(0.0)
     if min_extinction is None:
-        # clear air: cap D at a diffusion length of a few voxels so light leaves towards the faces
-        min_extinction = 0.3 / max(spacing)
-    sigma_tr = (sigma * (1 - albedo * gm)).clamp_min(min_extinction)
+        # cells thinner than 1e-3 optical depth are clear air (phi = 0, Marshak faces around them);
+        # D is capped at one that spreads light over ~10 voxels per unit time in thin cloud
+        min_extinction = 1e-3 / min(spacing)
+    cloud = (sigma > min_extinction).to(dt).detach()
+    sigma_tr = (sigma * (1 - albedo * gm)).clamp_min(0.03 / max(spacing))
     D = 1.0 / (3.0 * sigma_tr)
     sigma_a = sigma * (1 - albedo) + 1e-6
-    Q = albedo * sigma * sun_transmittance
-    prop = -sun_direction / sun_direction.norm()
-    # -div(3 D Q1) with Q1 = gm Q prop, at faces
-    b = Q.clone()
-    V = 3.0 * D * gm * Q
-    for axis in range(3):
-        pad = [0, 0] * 3
-        pad[2 * (2 - axis)] = 1
-        pad[2 * (2 - axis) + 1] = 1
-        Vp = F.pad(V * prop[axis], pad)
-        face = 0.5 * (Vp.narrow(axis, 0, V.shape[axis] + 1) + Vp.narrow(axis, 1, V.shape[axis] + 1))
-        b = b - (face.narrow(axis, 1, V.shape[axis]) - face.narrow(axis, 0, V.shape[axis])) / spacing[axis]
-    phi = solve_diffusion(D, sigma_a, b, spacing, max_iter, tol)
+    # similarity (delta-scaling with f = g_m): the forward-peaked part of each scattering stays in
+    # the sun's beam, which is then attenuated by sigma_tr only; the diffuse source is the rest
+    reduced_beam = torch.exp((1 - albedo * gm) * torch.log(sun_transmittance.clamp_min(1e-30)))
+    Q = albedo * (1 - gm) * sigma * reduced_beam
+    b = Q * cloud
+    phi = solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter, tol)
     # flux F = -D grad phi + 3 D Q1 (central differences at cells)
     r = view_direction / view_direction.norm()
     f_dot_r = 0
@@ -169,6 +175,6 @@ def diffusion_multiple_scattering(
         pad[2 * (2 - axis) + 1] = 1
         pp = F.pad(phi, pad)
         grad = (pp.narrow(axis, 2, phi.shape[axis]) - pp.narrow(axis, 0, phi.shape[axis])) / (2 * spacing[axis])
-        f_dot_r = f_dot_r + (-D * grad + V * prop[axis]) * r[axis]
+        f_dot_r = f_dot_r + (-D * grad) * cloud * r[axis]
     J = albedo / (4 * math.pi) * (phi - 3 * gm * f_dot_r)
     return J.clamp_min(0.0), dict(_Solve.last_info)
