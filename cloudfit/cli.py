@@ -14,17 +14,24 @@ from pathlib import Path
 from cloudfit.errors import CloudfitInputError
 
 
-def _stage(name: str, timings: dict):
+def _stage(name: str, timings: dict, bar=None):
+    """Time a stage, print its duration on stderr and advance the stage progress bar."""
+
     class _S:
         def __enter__(self):
             self.t = time.perf_counter()
-            print(f"[cloudfit] {name} ...", file=sys.stderr, flush=True)
+            if bar is not None:
+                bar.set_description(name)
 
         def __exit__(self, *exc):
             dt = time.perf_counter() - self.t
             timings[name] = dt
             if exc[0] is None:
-                print(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr, flush=True)
+                if bar is not None:
+                    bar.update(1)
+                    bar.write(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr)
+                else:
+                    print(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr, flush=True)
 
     return _S()
 
@@ -38,11 +45,14 @@ def cmd_render(args) -> int:
     from cloudfit.scene import build_scene, load_scene, parse_scene
     from forward.render import render
 
+    from tqdm import tqdm
+
     timings: dict[str, float] = {}
     out = check_writable(args.output, "EXR output")
     if out.suffix.lower() != ".exr":
         raise CloudfitInputError("output must be an .exr file", file=str(out), expected="*.exr", got=out.suffix)
-    with _stage("load scene", timings):
+    bar = tqdm(total=4, unit="stage", file=sys.stderr, leave=False, disable=None)
+    with _stage("load scene", timings, bar):
         if args.preset:
             cfg = parse_scene(preset(args.preset), file=f"preset:{args.preset}")
         elif args.scene:
@@ -51,16 +61,16 @@ def cmd_render(args) -> int:
             raise CloudfitInputError("nothing to render", expected="a SCENE.toml or --preset NAME", got=None)
         for override in args.set or []:
             cfg = _apply_override(cfg, override)
-    with _stage("build density grid and lights", timings):
+    with _stage("build density grid and lights", timings, bar):
         st = build_scene(cfg)
         hull = st.ray_hull()
-    with _stage("render", timings), torch.no_grad():
+    with _stage("render", timings, bar), torch.no_grad():
         res = render(st.density, st.medium, st.sun, st.sky, st.camera, st.settings, hull)
     for k, v in res.timings.items():
         print(f"[cloudfit]   {k}: {v:.3f} s", file=sys.stderr)
     if res.info:
         print(f"[cloudfit]   info: {json.dumps(res.info, default=str)}", file=sys.stderr)
-    with _stage("write EXR and PNG", timings):
+    with _stage("write EXR and PNG", timings, bar):
         rgb = res.radiance.float().cpu().numpy()
         layers = {}
         if cfg.output.aovs:
@@ -71,6 +81,7 @@ def cmd_render(args) -> int:
         exposure = cfg.output.exposure if cfg.output.exposure is not None else auto_exposure(rgb)
         png = out.with_suffix(".png")
         write_png_preview(png, rgb, exposure)
+    bar.close()
     if not np.isfinite(rgb).all():
         raise RuntimeError("render produced non-finite values; please report this scene")
     print(f"wrote {out} and {png} (PNG exposure {exposure:+.2f} stops); total {sum(timings.values()):.2f} s")
