@@ -51,5 +51,30 @@ def main(spp: int = 96, size: int = 32):
         w.writerows(rows)
 
 
+
+
+def compare_with_diffusion(spp: int = 96, size: int = 32):
+    """The renderer with sky light in the higher orders (diffusion) vs the MC's all-order sky light."""
+    d = preset("cumulus")
+    d["camera"]["width"] = d["camera"]["height"] = size
+    st = build_scene(parse_scene(d))
+    sky = ConstantSky(torch.ones(3))
+    dark_sun = Sun(st.sun.direction, torch.zeros(3))
+    mc = render_reference(st.density, st.medium, dark_sun, sky, st.camera,
+                          MonteCarloSettings(samples_per_pixel=spp, max_order=3, dtype=torch.float32))
+    cloud = mc.transmittance < 0.5
+    scattered_mc = float(sum(x[..., 0][cloud].mean() for x in mc.per_order[1:]))
+    for method in ("diffusion", "reference_pattern+diffusion"):
+        t = time.perf_counter()
+        ours = render(st.density, st.medium, dark_sun, sky, st.camera,
+                      RenderSettings(sky_elements=26, multiple_scattering=method), st.ray_hull())
+        dt = time.perf_counter() - t
+        first = float(ours.components["sky_light"][..., 0][cloud].mean())
+        multi = float(ours.components["sky_multiple"][..., 0][cloud].mean())
+        print(f"{method}: first {first:.4f} + higher {multi:.4f} = {first + multi:.4f} vs MC all orders "
+              f"{scattered_mc:.4f} (ratio {(first + multi) / scattered_mc:.3f}); {dt:.1f} s")
+
+
 if __name__ == "__main__":
     main()
+    compare_with_diffusion()

@@ -146,8 +146,12 @@ def diffusion_multiple_scattering(
     max_iter: int = 400,
     tol: float = 1e-6,
     min_extinction: float | None = None,
+    source_is_reduced: bool = False,
 ) -> tuple[torch.Tensor, dict]:
-    """J_ms (nx, ny, nz): source of all orders >= 2 towards the camera, per unit sun irradiance."""
+    """J_ms (nx, ny, nz): source of all orders >= 2 towards the camera, per unit sun irradiance.
+
+    With ``source_is_reduced`` the ``sun_transmittance`` argument is taken as the already
+    similarity-scaled incident light (used for sky light: sum over elements of E_l t_l^(1 - a g_m))."""
     dt = extinction.dtype
     albedo = torch.as_tensor(albedo, dtype=dt, device=extinction.device)
     gm = torch.as_tensor(mean_cosine, dtype=dt, device=extinction.device)
@@ -162,7 +166,10 @@ def diffusion_multiple_scattering(
     sigma_a = sigma * (1 - albedo) + 1e-6
     # similarity (delta-scaling with f = g_m): the forward-peaked part of each scattering stays in
     # the sun's beam, which is then attenuated by sigma_tr only; the diffuse source is the rest
-    reduced_beam = torch.exp((1 - albedo * gm) * torch.log(sun_transmittance.clamp_min(1e-30)))
+    if source_is_reduced:  # the caller already applied the similarity scaling (sky light)
+        reduced_beam = sun_transmittance
+    else:
+        reduced_beam = torch.exp((1 - albedo * gm) * torch.log(sun_transmittance.clamp_min(1e-30)))
     Q = albedo * (1 - gm) * sigma * reduced_beam
     b = Q * cloud
     phi = solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter, tol)

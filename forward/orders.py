@@ -99,3 +99,37 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         else:
             parts["sun_beyond_3rd"] = (jd - sum(parts.values())).clamp_min(0.0)
     return {k: upsample(v, cspec, spec) for k, v in parts.items()}, info
+
+
+def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, settings) -> tuple[torch.Tensor, dict]:
+    """Orders >= 2 of sky light (the paper ignores them): the diffusion solve of
+    ``forward.diffusion`` with the sky's first scattering as its source, one solve per colour.
+
+    Source per voxel: albedo (1 - g_m) sigma sum_l t_l^(1 - albedo g_m) E_l, with E_l the RGB
+    irradiance of sky element l and t_l the cloud's transmittance towards it (similarity scaling as
+    for the sun). Returns (3, nx, ny, nz) radiance and info."""
+    from forward.diffusion import diffusion_multiple_scattering
+    from forward.sky_light import as_radiance_function, element_intensities, element_transmittances, sky_elements
+
+    import math
+
+    dtype = extinction.dtype
+    sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)
+    elements = sky_elements(settings.sky_elements, dtype=dtype, device=extinction.device)
+    view = camera.look_at - camera.position
+    view = (view / view.norm()).to(dtype)
+    # isotropic phase: intensities are E_l / (4 pi)
+    irradiance = 4 * math.pi * element_intensities(view, as_radiance_function(sky), elements, g=0.0,
+                                                   phase_model="isotropic", rayleigh_fraction=0.0)  # (K, 3)
+    t = element_transmittances(sigma_c, cspec, elements)  # (K, ...)
+    gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=dtype), medium.rayleigh_fraction)
+    out = []
+    info = {}
+    for c in range(3):
+        # the diffusion code takes a sun transmittance T and builds its source from T^(1 - albedo g_m);
+        # hand it the element-weighted equivalent so that the source is sum_l E_l t_l^(1 - albedo g_m)
+        weighted = (irradiance[:, c].reshape(-1, 1, 1, 1) * t.clamp_min(1e-30) ** (1 - torch.as_tensor(medium.albedo, dtype=dtype) * gm)).sum(0)
+        j, info = diffusion_multiple_scattering(sigma_c, weighted, cspec.spacing, -view, view, medium.albedo, gm,
+                                                source_is_reduced=True)
+        out.append(upsample(j, cspec, spec))
+    return torch.stack(out, 0), info

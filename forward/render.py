@@ -161,6 +161,14 @@ def render(
         channels.extend(list(sky_src))
         names.extend(["sky_r", "sky_g", "sky_b"])
         lap("sky_light")
+        uses_diffusion = "diffusion" in str(info.get("chosen", settings.multiple_scattering))
+        if uses_diffusion:
+            from forward.orders import sky_higher_order_source
+
+            sky_ms, _ = sky_higher_order_source(extinction, spec, medium, sky, camera, settings)
+            channels.extend(list(sky_ms))
+            names.extend(["skyms_r", "skyms_g", "skyms_b"])
+            lap("sky_multiple_scattering")
 
     voxel_data = torch.stack(channels, 0)
 
@@ -193,6 +201,10 @@ def render(
         k = names.index("sky_r")
         sources.append(values[:, k : k + 3].clamp_min(0.0))
         comp_names.append("sky_light")
+    if "skyms_r" in names:
+        k = names.index("skyms_r")
+        sources.append(values[:, k : k + 3].clamp_min(0.0))
+        comp_names.append("sky_multiple")
     source = torch.cat(sources, 1)  # (S, 3 * n_components)
     radiance_parts, transmittance, weight = composite(samples, sigma * samples.length, source)
     lap("ray_march")
