@@ -81,8 +81,11 @@ def _check_value(value: Any, meta: dict, where: str, file: str | None) -> Any:
     return value
 
 
-def parse_section(cls, data: Any, section: str, file: str | None = None):
-    """Build dataclass ``cls`` from a TOML table, rejecting unknown keys and checking every value."""
+def parse_section(cls, data: Any, section: str, file: str | None = None, extra_kinds: dict | None = None):
+    """Build dataclass ``cls`` from a TOML table, rejecting unknown keys and checking every value.
+
+    ``extra_kinds`` maps a field-kind prefix to a parser ``(value, metadata, where, file) -> value``
+    for kinds this module does not know (e.g. the dataset's drawn distributions)."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -95,8 +98,14 @@ def parse_section(cls, data: Any, section: str, file: str | None = None):
     kwargs = {}
     for name, f in fields.items():
         where = f"{section}.{name}"
+        meta = dict(f.metadata)
+        parser = next((fn for prefix, fn in (extra_kinds or {}).items() if meta["kind"].startswith(prefix)), _check_value)
         if name in data:
-            kwargs[name] = _check_value(data[name], dict(f.metadata), where, file)
+            kwargs[name] = parser(data[name], meta, where, file)
+        elif parser is not _check_value and f.default is not MISSING:
+            kwargs[name] = parser(f.default, meta, where, file)
+        elif parser is not _check_value and f.default_factory is not MISSING:  # type: ignore[misc]
+            kwargs[name] = parser(f.default_factory(), meta, where, file)  # type: ignore[misc]
         elif f.default is MISSING and f.default_factory is MISSING:  # type: ignore[misc]
             raise CloudfitInputError(f"missing required key in [{section}]", file=file, key=where,
                                      expected=f.metadata.get("doc") or f.metadata["kind"], got=None,

@@ -50,7 +50,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from cloudfit.config import MISSING, _check_value, section_doc, spec
+from cloudfit.config import _check_value, parse_section, section_doc, spec
 from cloudfit.errors import CloudfitInputError
 
 FORMAT_VERSION = 1
@@ -329,33 +329,8 @@ class DatasetConfig:
 
 
 def _parse_section(cls, data: Any, section: str, file: str | None):
-    """Like ``cloudfit.config.parse_section`` (unknown keys rejected), with drawn parameters."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise CloudfitInputError("must be a table", file=file, key=section, expected="a [section] table", got=type(data).__name__)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    for key in data:
-        if key not in fields:
-            raise CloudfitInputError(f"unknown key in [{section}]", file=file, key=f"{section}.{key}",
-                                     fix="known keys: " + ", ".join(sorted(fields)))
-    kwargs = {}
-    for name, f in fields.items():
-        meta = dict(f.metadata)
-        where = f"{section}.{name}"
-        if name in data:
-            raw = data[name]
-        elif f.default is not MISSING:
-            raw = f.default
-        elif f.default_factory is not MISSING:  # type: ignore[misc]
-            raw = f.default_factory()  # type: ignore[misc]
-        else:  # pragma: no cover - every dataset key has a default
-            raise CloudfitInputError(f"missing required key in [{section}]", file=file, key=where)
-        if meta["kind"].startswith("dist_"):
-            kwargs[name] = _parse_dist(raw, meta, where, file)
-        else:
-            kwargs[name] = _check_value(raw, meta, where, file)
-    return cls(**kwargs)
+    """``cloudfit.config.parse_section`` (unknown keys rejected) with drawn parameters (``dist_*``)."""
+    return parse_section(cls, data, section, file, extra_kinds={"dist_": _parse_dist})
 
 
 def parse_config(data: dict, file: str | None = None) -> DatasetConfig:

@@ -17,7 +17,6 @@ import torch
 from PIL import Image
 
 from cloudfit.imageio import linear_to_srgb
-from cloudfit.model_cli import frame_camera
 from cloudfit.modelling import grow_cloud
 from cloudfit.scene import build_scene, parse_scene
 from forward.render import render

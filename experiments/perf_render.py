@@ -14,7 +14,6 @@ import os
 import platform
 import subprocess
 import sys
-import time
 
 CHILD = r'''
 import json, resource, sys, time, torch

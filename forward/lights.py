@@ -7,7 +7,7 @@ Directions: ``Sun.direction`` points from the scene **towards** the sun; light t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 

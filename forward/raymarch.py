@@ -12,7 +12,6 @@ Only the samples that exist are evaluated: the ragged list of (ray, segment) pai
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import torch
 
 from forward.camera import PinholeCamera
-from forward.grid import DensityGrid, GridSpec, sample_grid
+from forward.grid import DensityGrid, sample_grid
 from forward.lights import ConstantSky, Medium, Sun, constant_sky_radiance
 from forward.phase import phase_function
 from forward.raymarch import composite, ray_box_interval, ray_samples
@@ -148,8 +148,8 @@ def render(
 
         higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings)
         info.update(ms_info)
-        for name, field in higher.items():
-            channels.append(field)
+        for name, source_field in higher.items():
+            channels.append(source_field)
             names.append(name)
         lap("multiple_scattering")
 

@@ -6,7 +6,6 @@ import textwrap
 
 import numpy as np
 import pytest
-import torch
 
 from cloudfit.errors import CloudfitInputError
 from cloudfit.imageio import read_exr
