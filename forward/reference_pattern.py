@@ -28,7 +28,6 @@ in the view direction, to be multiplied by extinction in the ray march.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
