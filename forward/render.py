@@ -92,6 +92,31 @@ def _sky_radiance(sky, directions: torch.Tensor) -> torch.Tensor:
     return sky.radiance(directions).to(directions.dtype)
 
 
+def _aerial_perspective(sky, eye, directions, depth, alpha, block: int = 4):
+    """The air between eye and cloud, (transmittance, in-scatter) (H, W, 3) each. The air varies
+    slowly across the image, so large images evaluate it on blocks of ``block`` x ``block`` pixels
+    (alpha-weighted mean depth and mean direction per block) and interpolate bilinearly."""
+    H, W = depth.shape
+    if H * W <= 64 * 64 or H < 2 * block or W < 2 * block:
+        return sky.aerial_perspective(eye, directions, depth)
+    import torch.nn.functional as F
+
+    def pool(x):  # (H, W, C) -> (h, w, C)
+        return F.avg_pool2d(x.permute(2, 0, 1)[None], block, ceil_mode=True)[0].permute(1, 2, 0)
+
+    a = alpha[..., None].clamp_min(0.0)
+    wsum = pool(a)
+    d_block = torch.where(wsum > 1e-6, pool(a * depth[..., None]) / wsum.clamp_min(1e-6), torch.zeros_like(wsum))[..., 0]
+    dir_block = pool(directions)
+    dir_block = dir_block / dir_block.norm(dim=-1, keepdim=True)
+    t_b, in_b = sky.aerial_perspective(pool(eye), dir_block, d_block)
+
+    def up(x):
+        return F.interpolate(x.permute(2, 0, 1)[None], size=(H, W), mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
+
+    return up(t_b), up(in_b)
+
+
 def render(
     density: DensityGrid,
     medium: Medium,
@@ -223,7 +248,8 @@ def render(
     if settings.aerial_perspective and hasattr(sky, "aerial_perspective"):
         # eq. 3: cloud light dimmed by the air in front of it plus the air's own in-scatter; the sky
         # behind the cloud is what the eye sees of the sky, so background pixels are the sky itself.
-        air_t, air_in = sky.aerial_perspective(origins.reshape(H, W, 3), directions.reshape(H, W, 3), depth_img)
+        air_t, air_in = _aerial_perspective(sky, origins.reshape(H, W, 3), directions.reshape(H, W, 3), depth_img,
+                                            1.0 - T_img)
         image = background * T_img[..., None] + (1.0 - T_img[..., None]) * air_in + air_t * scattered
         components = {k: air_t * v for k, v in components.items()}
         components["air_inscatter"] = (1.0 - T_img[..., None]) * air_in
