@@ -97,14 +97,15 @@ def _path_weights(offsets, h, g, rayleigh_fraction, phase_model, s, r, dtype):
     # the whole sphere, so the two phase values that share it are integrated together over the
     # sub-voxels (the average of a product of two forward lobes is not the product of averages).
     centre = offsets.to(dtype) * h
-    g_geo = inv_r2.sum(1)  # (N,) geometric form factor integral dV / r^2 (km)
     centre_norm = centre.norm(dim=-1, keepdim=True)
     u_centre = torch.where(centre_norm > 0, centre / centre_norm.clamp_min(1e-12), torch.zeros_like(centre))
     i0 = int(torch.nonzero(offsets.abs().sum(1) == 0)[0])
     self_w = inv_r2[i0]  # (S,) sub-voxel dV / r^2 of the receiving voxel
     self_u = unit[i0]  # (S, 3)
-    a1 = g_geo * p((u_centre * r).sum(-1))  # hop o1 ending at P
-    a2 = g_geo * p((u_centre * s).sum(-1))  # hop o2 starting at the sun-lit voxel
+    # the end phases of each hop integrated over the hop's sub-voxels (as for the 2nd order): a
+    # forward lobe changes a lot across a near voxel
+    a1 = (inv_r2 * p((unit * r).sum(-1))).sum(1)  # hop o1 ending at P
+    a2 = (inv_r2 * p((unit * s).sum(-1))).sum(1)  # hop o2 starting at the sun-lit voxel
     self_eye = (self_w * p((self_u * r).sum(-1)) * p(u_centre @ self_u.t())).sum(-1) * a2  # o1 = 0
     self_first = (self_w * p((self_u * s).sum(-1)) * p(u_centre @ self_u.t())).sum(-1)  # o2 = 0
     both = (self_w[:, None] * self_w[None, :] * p((self_u * s).sum(-1))[None, :]
