@@ -23,6 +23,7 @@ from forward.grid import DensityGrid
 from forward.metaballs import voxelize_metaballs
 from forward.render import render
 res, px, method, backward, device = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4] == "1", sys.argv[5]
+torch.set_num_threads(int(sys.argv[6]))
 d = preset("cumulus")
 d["density"]["resolution"] = res
 d["camera"]["width"] = d["camera"]["height"] = px
@@ -59,6 +60,7 @@ def main() -> None:
     ap.add_argument("--images", default="128,256")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="docs/data/perf_render.csv")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per run")
     args = ap.parse_args()
     rows = []
     for method in args.methods.split(","):
@@ -66,7 +68,7 @@ def main() -> None:
             for px in map(int, args.images.split(",")):
                 row = dict(method=method, grid=res, image=px)
                 for backward in (0, 1):
-                    proc = subprocess.run([sys.executable, "-c", CHILD, str(res), str(px), method, str(backward), args.device],
+                    proc = subprocess.run([sys.executable, "-c", CHILD, str(res), str(px), method, str(backward), args.device, str(args.threads)],
                                           capture_output=True, text=True, check=True)
                     data = json.loads(proc.stdout.strip().splitlines()[-1])
                     key = "fwd_bwd" if backward else "fwd"
@@ -94,7 +96,7 @@ def main() -> None:
             if len(b) > 1:
                 k = (math.log(b[-1][key]) - math.log(b[0][key])) / (2 * math.log(b[-1]["image"] / b[0]["image"]))
                 print(f"{method} {key}: exponent in pixels at {g0}^3 = {k:.2f}")
-    print("machine:", platform.processor() or platform.machine(), os.cpu_count(), "cores; torch threads default")
+    print("machine:", platform.processor() or platform.machine(), os.cpu_count(), "cores;", args.threads, "torch threads")
 
 
 if __name__ == "__main__":
