@@ -1,0 +1,564 @@
+"""Fitting: recover metaballs, g, albedo (and exposure, white balance, sun, sky scale) from a render
+or a photo by differentiable rendering.
+
+Public API::
+
+    from cloudfit.fit import fit, load_target, builtin_target, FitOptions, FitResult, FitStatus
+    target = load_target("render.exr", scene="scene.toml")      # or a photo: load_target("cu.jpg")
+    result = fit(target, FitOptions(solver="adam"), outdir="fit_out")
+    print(result.summary())
+
+The loop (``fit``): initial balls from the target's cloud mask (``init``), then coarse-to-fine
+stages over an image pyramid (``losses``); after every stage but the last, a structure round prunes
+balls the image does not need and grows balls where the cloud is under-covered; each stage runs
+one solver (``torch_solvers``: Adam, L-BFGS; ``jax_solvers``: optimistix LM, Dogleg,
+Gauss-Newton, BFGS through ``jax_bridge``), checkpointing every few iterations (``checkpoint``).
+At the optimum, J^T J gives every free parameter an uncertainty; ``report`` writes the outputs.
+JAX is imported only when an optimistix solver is used.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cloudfit.fit.options import FitOptions
+from cloudfit.fit.result import FitResult, FitStatus
+from cloudfit.fit.targets import Target, builtin_target, load_target, random_cloud_scene, render_scene_target
+
+__all__ = ["fit", "FitOptions", "FitResult", "FitStatus", "Target", "load_target", "builtin_target",
+           "random_cloud_scene", "render_scene_target", "build_model", "initial_state", "uncertainties"]
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+# ---------------------------------------------------------------------------------------------
+# model and initial state
+# ---------------------------------------------------------------------------------------------
+
+def photo_camera(target: Target, options: FitOptions):
+    from forward.camera import PinholeCamera
+
+    p = math.radians(options.photo_pitch_deg)
+    D = options.photo_distance_km
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    return PinholeCamera(t([0.0, 0.0, 0.0]), t([0.0, D * math.cos(p), D * math.sin(p)]), t([0.0, 0.0, 1.0]),
+                         options.photo_fov_deg, target.width, target.height)
+
+
+def build_model(target: Target, options: FitOptions):
+    """(SceneModel, base CloudState, free groups) for a target."""
+    from cloudfit.fit.init import initial_sun_from_image
+    from cloudfit.fit.losses import image_pyramid
+    from cloudfit.fit.params import CloudState, SceneModel
+    from forward.lights import ConstantSky, angles_from_direction
+    from forward.render import RenderSettings
+
+    dtype = _dtype(options.dtype)
+    free = options.free_groups(target.kind)
+    if target.kind == "photo" and "exposure" not in free and not target.exposure_known:
+        pass  # the user chose to hold exposure; allowed
+    t = lambda v: torch.as_tensor(float(v), dtype=torch.float64)  # noqa: E731
+    if target.scene_cfg is not None:
+        from cloudfit.scene import build_scene
+
+        cfg = target.scene_cfg
+        st = build_scene(cfg, device="cpu", dtype=torch.float64)
+        camera = st.camera
+        if (camera.width, camera.height) != (target.width, target.height):
+            from cloudfit.fit.params import scaled_camera
+
+            camera = scaled_camera(camera, target.width, target.height)
+        settings = st.settings
+        sky = st.sky
+        sun_irr = st.sun.irradiance
+        sun_dir = st.sun.direction.double()
+        phase, rf = cfg.medium.phase, cfg.medium.rayleigh_fraction
+        extinction = cfg.medium.extinction_scale
+        resolution = options.grid_resolution or cfg.density.resolution
+        margin = cfg.density.margin_voxels
+        el, az = angles_from_direction(sun_dir)
+    else:
+        camera = photo_camera(target, options)
+        settings = RenderSettings()
+        sky_med = np.median(target.background.reshape(-1, 3), 0) if target.background is not None else [0.05, 0.08, 0.15]
+        sky = ConstantSky(torch.tensor(np.asarray(sky_med, dtype=np.float64)))
+        sun_irr = torch.ones(3, dtype=torch.float64)
+        sun_dir = None
+        phase, rf = "cornette_shanks", 0.05
+        extinction = options.photo_extinction
+        resolution = options.grid_resolution or 64
+        margin = 1.0
+        el, az = initial_sun_from_image(target.image, target.cloud, camera)
+    background = "image" if (target.kind == "photo" and target.background is not None) else "scene"
+    bgs = []
+    if background == "image":
+        bgs = image_pyramid(torch.as_tensor(target.background, dtype=dtype), options.levels)
+    model = SceneModel(camera=camera, settings=settings, sky=sky, sun_irradiance=sun_irr, sun_direction=sun_dir,
+                       phase_model=phase, rayleigh_fraction=float(rf), resolution=int(resolution),
+                       margin_voxels=float(margin), background=background, background_images=bgs,
+                       sun_free="sun" in free, dtype=dtype)
+    z = torch.zeros(0, dtype=torch.float64)
+    base = CloudState(torch.zeros(0, 3, dtype=torch.float64), z, z, t(options.g_init), t(options.albedo_init),
+                      t(extinction), t(el), t(az), t(0.0), torch.zeros(2, dtype=torch.float64), t(1.0))
+    return model, base, free
+
+
+def initial_state(target: Target, model, base, options: FitOptions):
+    """Initial balls (from the cloud mask) and, when exposure is free, the exposure that best matches
+    the cloud pixels' brightness. Returns (state, discs, info)."""
+    from cloudfit.fit.init import camera_depth, initial_balls
+
+    depth = options.depth_km or (camera_depth(model.camera) if target.kind == "render" or target.scene_cfg is not None
+                                 else options.photo_distance_km)
+    c, r, d, discs = initial_balls(target.cloud, model.camera, depth, float(base.extinction_scale), target.alpha,
+                                   options.max_balls, options.init_coverage, options.min_radius_px)
+    state = base.with_balls(c, r, d)
+    info = dict(depth_km=depth, initial_balls=len(discs))
+    return state, discs, info
+
+
+def level_resolution(full_res: int, level: int) -> int:
+    """Voxels along the longest axis at pyramid level ``level``: the full grid at levels 0 and 1
+    (so the half-size stage already sees the final discretisation of the balls), halved per level
+    beyond, at least 24."""
+    return max(min(24, full_res), int(round(full_res / 2 ** max(level - 1, 0))))
+
+
+def _exposure_init(state, model, target, levels_data, free):
+    """Least-squares gain of the cloud light on the cloud pixels (coarsest level), as stops."""
+    if "exposure" not in free or state.num_balls == 0:
+        return state
+    from dataclasses import replace
+
+    data = levels_data[-1]
+    with torch.no_grad():
+        img, alpha, out = model.render(state, data.width, data.height, data.level,
+                                       level_resolution(model.resolution, data.level))
+        if out is None:
+            return state
+        m = (data.cloud & (data.weight > 0))[..., None].to(img.dtype)
+        if model.background == "image":
+            cloud = (out.radiance - out.components["background"])
+            bg = model._background(data.level, data.height, data.width, None)
+            rhs = data.image.to(img.dtype) - out.transmittance[..., None] * bg
+        else:
+            cloud = out.radiance
+            rhs = data.image.to(img.dtype)
+        num = (m * cloud * rhs).sum()
+        den = (m * cloud * cloud).sum()
+        if float(den) <= 0 or float(num) <= 0:
+            return state
+        gain = float(num / den)
+    return replace(state, exposure_stops=torch.tensor(math.log2(gain), dtype=torch.float64))
+
+
+# ---------------------------------------------------------------------------------------------
+# grow / prune
+# ---------------------------------------------------------------------------------------------
+
+def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
+                    stage: int):
+    """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
+    quarter of the balls per round, the least useful first, never the last ball), then grow up to
+    ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
+    below 0.5, or below half the target's alpha where it is known) and on the high-residual cloud
+    pixels (3x3-mean |luminance error| > ``grow_residual`` x the median cloud luminance), by the same
+    disc packing as the initialisation, at the median depth of the existing balls; a grown ball
+    must then earn its place at the next prune test."""
+    from cloudfit.fit.init import balls_from_discs, pack_discs
+
+    def loss_of(s):
+        obj = objective_factory(s)
+        return obj.image_only_loss(obj.params.pack(s))
+
+    base_loss = loss_of(state)
+    B = state.num_balls
+    if options.prune and B > 1:
+        incs = []
+        for b in range(B):
+            keep = [i for i in range(B) if i != b]
+            s = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            incs.append((loss_of(s) - base_loss) / max(base_loss, 1e-30))
+        order = np.argsort(incs)
+        log.append(dict(stage=stage, action="prune-test", balls=B,
+                        smallest_increases=[round(float(incs[int(b)]), 6) for b in order[:6]]))
+        drop = [int(b) for b in order[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
+        if drop:
+            keep = [i for i in range(B) if i not in drop]
+            state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            log.append(dict(stage=stage, action="prune", balls=sorted(drop), loss_increase=[float(incs[b]) for b in sorted(drop)],
+                            criterion=f"relative loss increase < {options.prune_tol}", now=state.num_balls))
+    if options.grow and options.grow_max > 0 and state.num_balls < options.max_balls:
+        with torch.no_grad():
+            img, alpha, _ = model.render(state, data.width, data.height, data.level,
+                                         level_resolution(model.resolution, data.level))
+        a = alpha.double().numpy()
+        cloud = data.cloud.numpy()
+        if target.alpha is not None and data.level == 0:
+            under = cloud & (a < 0.5 * target.alpha)
+        else:
+            under = cloud & (a < 0.5)
+        if options.grow_residual > 0:
+            from scipy import ndimage
+
+            from cloudfit.fit.targets import luminance
+
+            lt = luminance(data.image.double().numpy())
+            lf = luminance(img.double().numpy())
+            err = ndimage.uniform_filter(np.abs(lf - lt), 3)
+            ref = max(float(np.median(lt[cloud])) if cloud.any() else float(lt.mean()), 1e-12)
+            under = under | (cloud & (err > options.grow_residual * ref))
+        n_new = min(options.grow_max, options.max_balls - state.num_balls)
+        discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
+        if discs:
+            cam = model.camera_for(data.width, data.height)
+            cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+            fwd = cam.basis()[2]
+            depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
+            depth = float(depths.median())
+            talpha = None
+            if target.alpha is not None:
+                f = target.width // data.width
+                talpha = target.alpha[::f, ::f][: data.height, : data.width]
+            c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
+            state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
+                                     torch.cat([state.densities, d]))
+            log.append(dict(stage=stage, action="grow", added=len(discs), discs_px=[[round(v, 2) for v in x] for x in discs],
+                            criterion=f"disc radius >= {options.grow_min_px} px in the under-covered or "
+                                      f"high-residual (> {options.grow_residual:g} x median cloud luminance) pixels",
+                            now=state.num_balls))
+    return state
+
+
+# ---------------------------------------------------------------------------------------------
+# uncertainties
+# ---------------------------------------------------------------------------------------------
+
+def uncertainties(objective, u: torch.Tensor, cached=None) -> dict:
+    """1-sigma of every free parameter from the Gauss-Newton Hessian J^T J of the L2 residuals at u:
+    Cov_u = s^2 (J^T J)^+ with s^2 = |r|^2 / (N - P), propagated to physical values through the
+    transforms' Jacobian D: Cov = D Cov_u D^T. J comes from the bridge's torch side (P double-vjp JVPs)."""
+    from cloudfit.fit.jax_bridge import TorchFunction
+    from cloudfit.fit.losses import Objective
+
+    obj = objective
+    if not obj.least_squares:
+        obj = Objective(objective.model, objective.params, objective.base, objective.data, {"l2": 1.0},
+                        objective.resolution, 0.0, None)
+    P = int(u.numel())
+    N = obj.num_residuals()
+    # reuse the least-squares solver's bridge (its Jacobian at the optimum is often cached already)
+    tf = cached if cached is not None and cached.n_in == P and cached.n_out == N else \
+        TorchFunction(obj.residuals, P, N, dtype=torch.float64)
+    r = tf.value(u.numpy())
+    J = tf.jacobian(u.numpy())
+    dof = max(N - P, 1)
+    s2 = float(np.sum(r * r)) / dof
+    H = J.T @ J
+    w, V = np.linalg.eigh(H)
+    cutoff = max(w.max(), 1e-300) * 1e-12
+    inv = np.where(w > cutoff, 1.0 / np.where(w > cutoff, w, 1.0), 0.0)
+    cov_u = s2 * (V * inv) @ V.T
+    unidentified = w <= cutoff
+    ud = u.detach().clone()
+    D = torch.autograd.functional.jacobian(lambda x: obj.params.physical_vector(x, obj.base), ud).numpy()
+    phys = obj.params.physical_vector(ud, obj.base).detach().numpy()
+    cov = D @ cov_u @ D.T
+    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    # a parameter along a null direction of J^T J is unidentified: infinite sigma
+    null_weight = (V[:, unidentified] ** 2).sum(1) if unidentified.any() else np.zeros(P)
+    names = obj.params.names()
+    out = {}
+    for i, n in enumerate(names):
+        s = float("inf") if null_weight[i] > 1e-2 else float(sig[i])
+        out[n] = dict(value=float(phys[i]), sigma=s)
+    out["_meta"] = dict(residual_variance=s2, dof=dof, jtj_condition=float(w.max() / max(w.min(), 1e-300)),
+                        unidentified_directions=int(unidentified.sum()), jacobian_shape=[int(N), int(P)],
+                        bridge_stats=dict(tf.stats))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the fit loop
+# ---------------------------------------------------------------------------------------------
+
+def _make_solver(name, objective, u0, options, n_iters):
+    if name in ("adam", "lbfgs"):
+        from cloudfit.fit.torch_solvers import make_torch_solver
+
+        return make_torch_solver(name, objective, u0, options, n_iters)
+    try:
+        from cloudfit.fit.jax_solvers import make_jax_solver
+    except ImportError as exc:  # pragma: no cover - jax / optimistix not installed
+        from cloudfit.fit.torch_solvers import make_torch_solver
+
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.message = f"optimistix unavailable ({exc}); used torch L-BFGS instead of {name}"
+        return solver
+    return make_jax_solver(name, objective, u0, options, n_iters)
+
+
+class _Progress:
+    def __init__(self, total, enabled):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="fit", unit="it", file=sys.stderr, dynamic_ncols=True, leave=True)
+
+    def update(self, n, **post):
+        if self.bar is not None:
+            self.bar.update(n)
+            self.bar.set_postfix(post, refresh=False)
+
+    def skip_to(self, n):
+        if self.bar is not None and n > self.bar.n:
+            self.bar.update(n - self.bar.n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | None = None, resume: bool = False,
+        progress: bool = True, stop_after: int | None = None, write_outputs: bool = True) -> FitResult:
+    """Fit the target; see the module docstring. ``stop_after`` (tests) simulates a kill after that
+    many iterations (after the checkpoint is written). With ``outdir``, checkpoints go there and,
+    with ``write_outputs``, the report files at the end."""
+    from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
+    from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
+    from cloudfit.fit.params import CloudState, FitParameters
+
+    options = options or FitOptions()
+    torch.manual_seed(options.seed)
+    t0 = time.perf_counter()
+    outdir = Path(outdir) if outdir is not None else None
+    ckpt_path = outdir / CHECKPOINT_NAME if outdir is not None else None
+    fp = fingerprint(target.image, options.to_dict(), dict(kind=target.kind, path=str(target.path)))
+
+    if not target.has_cloud:
+        res = FitResult(FitStatus.no_cloud, f"{FitStatus.no_cloud.message} ({int(target.cloud.sum())} cloud pixels "
+                        f"in {target.width}x{target.height}; mask: {target.info.get('mask', {}).get('method', '?')})",
+                        options.solver, info=dict(target=target.info))
+        if outdir is not None and write_outputs:
+            from cloudfit.fit.report import write_report
+
+            write_report(res, target, options, outdir, None)
+        return res
+
+    model, base, free = build_model(target, options)
+    levels_data = build_levels(target.image, target.weight, target.cloud, options.levels, model.dtype, options.loss_mask)
+    n_stages = options.levels + 1
+    full_res = model.resolution
+
+    def stage_level(s):
+        return options.levels - s
+
+    def stage_resolution(s):
+        return level_resolution(full_res, stage_level(s))
+
+    def objective_for(state, params, stage, u_prior=None):
+        return Objective(model, params, state, levels_data[stage_level(stage)], options.loss, stage_resolution(stage),
+                         options.reg_weight, u_prior, options.log_eps)
+
+    history: list = []
+    structure: list = []
+    elapsed_before = 0.0
+    start_stage, start_iter = 0, 0
+    ck = None
+    info: dict = dict(target=target.info, free=list(free))
+    if resume and ckpt_path is not None and ckpt_path.is_file():
+        ck = load_checkpoint(ckpt_path, fp)
+        state = CloudState.from_json(ck["state"])
+        history, structure = ck["history"], ck["structure"]
+        elapsed_before = ck["elapsed"]
+        start_stage, start_iter = ck["stage"], ck["iteration"]
+        info.update(ck["info"])
+        info["resumed_from"] = dict(stage=start_stage, iteration=start_iter, elapsed_s=elapsed_before)
+    else:
+        state, discs, init_info = initial_state(target, model, base, options)
+        state = _exposure_init(state, model, target, levels_data, free)
+        info.update(init_info)
+        structure.append(dict(stage=-1, action="init", balls=state.num_balls,
+                              criterion=f"disc packing of the cloud mask's distance transform to {options.init_coverage:.0%} coverage"))
+        if state.num_balls == 0:
+            res = FitResult(FitStatus.no_cloud, FitStatus.no_cloud.message + " (no disc of the minimum radius fits)",
+                            options.solver, info=info)
+            return res
+
+    total_iters = sum(options.iters)
+    bar = _Progress(total_iters, progress)
+    bar.skip_to(len(history))
+    status = FitStatus.max_iterations
+    message = ""
+    solver_message = ""
+    global_it = len(history)
+    total_evals = int(ck.get("evaluations", 0)) if ck is not None else 0
+    last_objective = None
+    last_u = None
+    params = None
+    stop = False
+    time_limit = options.time_limit_s
+
+    def elapsed():
+        return elapsed_before + time.perf_counter() - t0
+
+    def checkpoint(stage, it, st, params_, solver_, u_prior_, stage_loss0_):
+        if ckpt_path is None:
+            return
+        save_checkpoint(ckpt_path, dict(
+            fingerprint=fp, stage=stage, iteration=it, state=st.to_json(),
+            params=None if params_ is None else params_.to_json(),
+            solver=None if solver_ is None else solver_.state_dict(),
+            u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_,
+            history=history, structure=structure, elapsed=elapsed(), info=info, evaluations=total_evals))
+
+    try:
+        for stage in range(start_stage, n_stages):
+            level = stage_level(stage)
+            n_iters = options.iters[stage]
+            resuming_here = ck is not None and stage == start_stage and ck.get("solver") is not None
+            if resuming_here:
+                params = FitParameters.from_json(ck["params"])
+                u_prior = ck["u_prior"]
+                stage_loss0 = ck["stage_loss0"]
+            else:
+                params = FitParameters.for_state(free, state)
+                u_prior = params.pack(state)
+                stage_loss0 = None
+            objective = objective_for(state, params, stage, u_prior)
+            name = options.stage_solver(stage == n_stages - 1)
+            solver = _make_solver(name, objective, u_prior, options, n_iters)
+            it0 = 0
+            if resuming_here:
+                solver.load_state_dict(ck["solver"])
+                it0 = start_iter
+            last_objective = (objective, stage, solver)
+            last_now = elapsed()
+            converged = False
+            for it in range(it0, n_iters):
+                loss, conv = solver.step()
+                global_it += 1
+                now = elapsed()
+                if not math.isfinite(loss):
+                    status = FitStatus.nan
+                    message = f"{status.message} (stage {stage}, level {level}, iteration {it + 1})"
+                    if solver.message.startswith("solver error"):
+                        status = FitStatus.solver_error
+                        message = f"{status.message}: {solver.message}"
+                    stop = True
+                    solver.u = solver.last_finite_u
+                    break
+                if stage_loss0 is None:
+                    stage_loss0 = loss
+                history.append(dict(iteration=global_it, time_s=now, loss=loss, stage=stage, level=level,
+                                    balls=state.num_balls, evaluations=objective.evaluations))
+                bar.update(1, loss=f"{loss:.3e}", stage=stage, balls=state.num_balls)
+                if loss > options.divergence_factor * stage_loss0:
+                    status = FitStatus.diverged
+                    message = f"{status.message} (loss {loss:.3g} > {options.divergence_factor:g} x {stage_loss0:.3g}, stage {stage}, iteration {it + 1})"
+                    solver.u = solver.last_finite_u
+                    stop = True
+                    break
+                if conv:
+                    converged = True
+                    solver_message = solver.message
+                    break
+                step_dt = now - last_now
+                last_now = now
+                # stop when the limit is passed, or would be passed by one more iteration like this one
+                if time_limit is not None and (now > time_limit or now + step_dt > time_limit):
+                    status = FitStatus.time_limit
+                    message = (f"{status.message} ({now:.1f} s elapsed, limit {time_limit:g} s would be passed by the "
+                               f"next iteration; stage {stage}, iteration {it + 1})")
+                    stop = True
+                    break
+                if options.checkpoint_every and (it + 1) % options.checkpoint_every == 0 and it + 1 < n_iters:
+                    checkpoint(stage, it + 1, state, params, solver, u_prior, stage_loss0)
+                    if stop_after is not None and global_it >= stop_after:
+                        bar.close()
+                        return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
+                                         options.solver, history=history, info=info)
+            solver_message = solver.message
+            total_evals += objective.evaluations
+            u_final = solver.u.detach().clone()
+            state = params.unpack(u_final, state).detach()
+            last_u = u_final
+            if stop:
+                break
+            if converged and stage == n_stages - 1:
+                status = FitStatus.converged
+            if stage < n_stages - 1:
+                if options.prune or options.grow:
+                    state = structure_round(state, model, levels_data[level],
+                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s), st),
+                                            options, target, structure, stage)
+                checkpoint(stage + 1, 0, state, None, None, None, None)
+                if stop_after is not None and global_it >= stop_after:
+                    bar.close()
+                    return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
+                                     options.solver, history=history, info=info)
+    finally:
+        bar.close()
+
+    if status == FitStatus.max_iterations and converged:
+        status = FitStatus.converged
+    if not message:
+        message = status.message
+
+    # final evaluation at full size and full grid
+    if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
+        final_obj, _, final_solver = last_objective
+        final_params, u_star = final_obj.params, last_u
+    else:
+        final_params = FitParameters.for_state(free, state)
+        final_obj = objective_for(state, final_params, n_stages - 1, None)
+        u_star, final_solver = final_params.pack(state), None
+    with torch.no_grad():
+        img, alpha = final_obj.image(u_star)
+        final_loss = float(final_obj.loss_fn.total(img))
+    fit_img = img.double().numpy()
+    fit_alpha = alpha.double().numpy()
+    valid = target.weight > 0
+    metrics = dict(
+        image_rel_rmse=relative_rmse(fit_img, target.image, valid),
+        cloud_rel_rmse=relative_rmse(fit_img, target.image, target.cloud & valid),
+        ssim=ssim_value(fit_img, target.image),
+        cloud_ssim=ssim_value(fit_img, target.image, target.cloud),
+    )
+    unc = {}
+    if options.uncertainty and math.isfinite(final_loss):
+        try:
+            cached = getattr(final_solver, "tf", None) if final_solver is not None and final_obj.least_squares else None
+            unc = uncertainties(final_obj, u_star, cached)
+        except Exception as exc:  # report, never crash at the end of a fit
+            unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
+    if target.truth is not None:
+        metrics["g_error"] = float(state.g) - target.truth["g"]
+        metrics["albedo_error"] = float(state.albedo) - target.truth["albedo"]
+        metrics["true_balls"] = target.truth["n_balls"]
+    info["timings"] = dict(fit_s=elapsed())
+    solver_names = options.solver if options.stage_solver(True) == options.solver else \
+        f"{options.solver}+{options.stage_solver(True)}"
+    res = FitResult(status, message, solver_names, loss=final_loss, time_s=elapsed(), iterations=len(history),
+                    evaluations=total_evals, state=state, params=final_params, history=history,
+                    structure=structure, uncertainty=unc, metrics=metrics, solver_message=solver_message,
+                    fit_image=fit_img, fit_alpha=fit_alpha, info=info)
+    if outdir is not None and write_outputs:
+        from cloudfit.fit.report import write_report
+
+        res.info["outputs"] = str(outdir)
+        write_report(res, target, options, outdir, model)
+    if ckpt_path is not None:
+        from cloudfit.fit.checkpoint import remove_checkpoint
+
+        remove_checkpoint(ckpt_path)  # the fit is complete: a later --resume starts afresh
+    return res

@@ -1,0 +1,136 @@
+"""optimistix solvers (JAX) driving the torch forward model through ``jax_bridge``.
+
+* ``lm``: ``optimistix.LevenbergMarquardt`` (damped Gauss-Newton, QR of [J; sqrt(lambda) I]);
+* ``dogleg``: ``optimistix.Dogleg`` (trust region between the Gauss-Newton and Cauchy steps);
+* ``gauss_newton``: ``optimistix.GaussNewton`` (undamped, QR least-squares step);
+* ``bfgs``: ``optimistix.BFGS`` on the scalar loss (any loss terms; reverse-mode gradient).
+
+The least-squares solvers run with their default ``options={"jac": "fwd"}``: ``jax.linearize``
+of the residual function, whose linear part is the bridge's JVP primitive; the QR factorisation
+materialises it with one batched host call (P double-vjp JVPs in torch), the Dogleg's gradient
+``J^T r`` goes through the JVP primitive's transpose (one torch VJP). BFGS asks for
+``autodiff_mode="bwd"``: linearise + transpose = one torch reverse pass per gradient.
+
+The solvers are stepped from Python (``solver.init`` / ``step`` / ``terminate``, each jitted once
+per stage with ``equinox.filter_jit``), so the fit loop can record the loss, checkpoint the
+solver state (its array leaves) and resume, exactly like the torch solvers. ``message`` is
+optimistix's own ``RESULTS`` text.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from cloudfit.fit.jax_bridge import TorchFunction, jax_function
+from cloudfit.fit.torch_solvers import StageSolver
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import optimistix as optx  # noqa: E402
+
+
+def results_message(result) -> tuple[str, str]:
+    """(name, readable message) of an optimistix RESULTS value."""
+    msg = optx.RESULTS[result]
+    name = "successful"
+    for n in ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence", "singular",
+              "breakdown", "stagnation"):
+        item = getattr(optx.RESULTS, n, None)
+        if item is not None and bool(result == item):
+            name = n
+            break
+    return name, (msg or "successful")
+
+
+class OptimistixSolver(StageSolver):
+    def __init__(self, objective, u0, options, n_iters, kind: str):
+        super().__init__(objective, u0, options, n_iters)
+        self.name = kind
+        self.kind = kind
+        P = int(self.u.numel())
+        if kind == "bfgs":
+            self.tf = TorchFunction(lambda u: objective.loss(u).reshape(1), P, 1, dtype=torch.float64)
+            f = jax_function(self.tf)
+
+            def fn(y, args):
+                return f(y)[0], None
+
+            self.solver = optx.BFGS(rtol=options.rtol, atol=options.atol)
+            self.opts = {"autodiff_mode": "bwd"}
+            f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+        else:
+            N = objective.num_residuals()
+            self.tf = TorchFunction(objective.residuals, P, N, dtype=torch.float64)
+            f = jax_function(self.tf)
+
+            def fn(y, args):
+                return f(y), None
+
+            cls = {"lm": optx.LevenbergMarquardt, "dogleg": optx.Dogleg, "gauss_newton": optx.GaussNewton}[kind]
+            self.solver = cls(rtol=options.rtol, atol=options.atol)
+            self.opts = {"jac": "fwd"}
+            f_struct = jax.ShapeDtypeStruct((N,), jnp.float64)
+        self.fn = fn
+        self.y = jnp.asarray(self.u.numpy())
+        self.tags = frozenset()
+        self.state = self.solver.init(fn, self.y, None, self.opts, f_struct, None, self.tags)
+        self._step = eqx.filter_jit(lambda y, st: self.solver.step(self.fn, y, None, self.opts, st, self.tags))
+        self._term = eqx.filter_jit(lambda y, st: self.solver.terminate(self.fn, y, None, self.opts, st, self.tags))
+        self.message = "running"
+        self.result_name = "running"
+
+    def _loss_at(self, y) -> float:
+        u = np.asarray(y, dtype=np.float64)
+        if self.kind == "bfgs":
+            return float(self.tf.value(u)[0])
+        r = self.tf.value(u)
+        return float(np.sum(r * r))
+
+    def step(self):
+        done, result = self._term(self.y, self.state)
+        if bool(done):
+            self.result_name, self.message = results_message(result)
+            return self._loss_at(self.y), True
+        try:
+            y, state, _ = self._step(self.y, self.state)
+        except Exception as exc:  # a torch error inside a callback
+            self.message = f"solver error: {type(exc).__name__}: {exc}"[:500]
+            self.result_name = "error"
+            return float("nan"), False
+        self.iteration += 1
+        y_np = np.asarray(y)
+        if not np.isfinite(y_np).all():
+            return float("nan"), False
+        self.y, self.state = y, state
+        self.u = torch.as_tensor(y_np.copy(), dtype=torch.float64)
+        self.message = (f"{type(self.solver).__name__}: {self.iteration} steps taken; optimistix's termination "
+                        f"test not met yet (iteration budget of the stage)")
+        loss = self._loss_at(y)
+        if math.isfinite(loss):
+            self.last_finite_u = self.u.clone()
+        return loss, False
+
+    def state_dict(self):
+        from cloudfit.fit.checkpoint import serialise_pytree
+
+        d = super().state_dict()
+        d["jax_state"] = serialise_pytree(self.state)
+        d["y"] = np.asarray(self.y).copy()
+        return d
+
+    def load_state_dict(self, d):
+        from cloudfit.fit.checkpoint import deserialise_pytree
+
+        super().load_state_dict(d)
+        self.y = jnp.asarray(d["y"])
+        self.state = deserialise_pytree(d["jax_state"], self.state)
+
+
+def make_jax_solver(name: str, objective, u0, options, n_iters) -> OptimistixSolver:
+    if name not in ("lm", "dogleg", "gauss_newton", "bfgs"):
+        raise ValueError(f"not an optimistix solver: {name}")
+    return OptimistixSolver(objective, u0, options, n_iters, name)

@@ -1,0 +1,83 @@
+"""One result type for every solver, with a readable status (like optimistix's RESULTS)."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class FitStatus(enum.Enum):
+    """How a fit ended; ``.message`` is the readable text."""
+
+    converged = "converged: the solver's convergence test was met"
+    max_iterations = "finished: every stage used its iteration budget (no convergence test fired)"
+    time_limit = "stopped: the time limit was reached; the best parameters so far are reported"
+    diverged = "diverged: the loss grew past divergence_factor x its stage's initial value; the best parameters so far are reported"
+    nan = "failed: the loss or its gradient became NaN or infinite; the last finite parameters are reported"
+    no_cloud = "no cloud: the target's cloud mask is empty, there is nothing to fit"
+    solver_error = "failed: the solver reported an error (see solver_message)"
+
+    @property
+    def message(self) -> str:
+        return self.value
+
+    @property
+    def ok(self) -> bool:
+        return self in (FitStatus.converged, FitStatus.max_iterations, FitStatus.time_limit)
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.ok else 3
+
+
+@dataclass
+class FitResult:
+    """Outcome of ``cloudfit.fit.fit``.
+
+    ``status`` is a ``FitStatus``; ``message`` adds where/why (iteration, solver text). ``state`` is
+    the fitted ``CloudState``; ``history`` rows are dicts (iteration, time_s, loss, stage, level,
+    balls); ``structure`` lists the grow/prune decisions; ``uncertainty`` maps each free parameter
+    to its value and 1-sigma from the Gauss-Newton Hessian J^T J at the optimum."""
+
+    status: FitStatus
+    message: str
+    solver: str
+    loss: float = float("nan")
+    time_s: float = 0.0
+    iterations: int = 0
+    evaluations: int = 0
+    state: object | None = None
+    params: object | None = None
+    history: list = field(default_factory=list)
+    structure: list = field(default_factory=list)
+    uncertainty: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+    solver_message: str = ""
+    fit_image: np.ndarray | None = None
+    fit_alpha: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status.ok
+
+    @property
+    def num_balls(self) -> int:
+        return 0 if self.state is None else int(self.state.num_balls)
+
+    def summary(self) -> str:
+        lines = [f"status: {self.status.name} - {self.message}"]
+        if self.solver_message:
+            lines.append(f"solver ({self.solver}): {self.solver_message}")
+        lines.append(f"loss {self.loss:.4g} after {self.iterations} iterations in {self.time_s:.1f} s; "
+                     f"{self.num_balls} balls")
+        for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim"):
+            if k in self.metrics:
+                lines.append(f"{k}: {self.metrics[k]:.4g}")
+        for k in ("g", "albedo", "extinction", "exposure"):
+            if k in self.uncertainty:
+                u = self.uncertainty[k]
+                lines.append(f"{k} = {u['value']:.4f} +- {u['sigma']:.2g}")
+        return "\n".join(lines)

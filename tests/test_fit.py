@@ -1,0 +1,199 @@
+"""cloudfit fit: a tiny recovery, valid unconstrained maps, clear statuses for NaN / divergence / no
+cloud, checkpoint + resume ending where an uninterrupted fit ends, outputs, and bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cloudfit.errors import CloudfitInputError
+from cloudfit.fit import FitOptions, FitStatus, fit, load_target, render_scene_target
+from cloudfit.fit.params import G_MAX, CloudState, FitParameters
+from cloudfit.fit.targets import Target, random_cloud_scene
+
+PHOTOS = Path(__file__).resolve().parents[1].parent / "shared" / "photos"
+
+
+def tiny_target(seed=2, n=3, size=24, res=20):
+    return render_scene_target(random_cloud_scene(seed, n_balls=n, size=size, resolution=res), name=f"tiny{seed}")
+
+
+def quick(**kw):
+    base = dict(levels=1, iters=[10, 15], checkpoint_every=4, uncertainty=False, max_balls=8)
+    base.update(kw)
+    return FitOptions(**base)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def test_tiny_synthetic_recovery():
+    target = tiny_target(2, n=3, size=32, res=24)
+    opts = FitOptions(levels=1, iters=[40, 12], lr=0.05, max_balls=8, uncertainty=True)  # adam, then lm
+    res = fit(target, opts, progress=False)
+    assert res.success, res.message
+    first = res.history[0]["loss"]
+    assert res.loss < 0.05 * first
+    assert res.metrics["image_rel_rmse"] < 0.03
+    assert 1 <= res.num_balls <= 8
+    assert math.isfinite(res.uncertainty["g"]["sigma"])
+    assert abs(float(res.state.g) - target.truth["g"]) < 0.2
+
+
+def test_unconstrained_maps_keep_parameters_valid():
+    t = lambda v: torch.tensor(float(v), dtype=torch.float64)  # noqa: E731
+    state = CloudState(torch.tensor([[0.0, 0.0, 1.5], [0.3, 0.1, 1.6]], dtype=torch.float64),
+                       torch.tensor([0.4, 0.2], dtype=torch.float64), torch.tensor([1.0, 0.5], dtype=torch.float64),
+                       t(0.8), t(0.95), t(30.0), t(40.0), t(250.0), t(0.5), torch.tensor([0.1, -0.2], dtype=torch.float64),
+                       t(1.2))
+    groups = ("centres", "radii", "densities", "g", "albedo", "extinction", "sun", "exposure", "white_balance", "sky_scale")
+    p = FitParameters.for_state(groups, state)
+    u = p.pack(state)
+    back = p.unpack(u, state)
+    for k in ("centres", "radii", "densities", "g", "albedo", "extinction_scale", "sun_elevation_deg",
+              "sun_azimuth_deg", "exposure_stops", "white_balance", "sky_scale"):
+        np.testing.assert_allclose(getattr(back, k).numpy(), getattr(state, k).numpy(), rtol=1e-9, atol=1e-9)
+    rng = np.random.default_rng(0)
+    for scale in (1.0, 30.0, 1e3):
+        s = p.unpack(torch.as_tensor(rng.standard_normal(u.numel()) * scale), state)
+        assert bool((s.radii > 0).all()) and bool((s.densities >= 0).all())
+        assert abs(float(s.g)) <= G_MAX and 0.0 <= float(s.albedo) <= 1.0
+        assert float(s.extinction_scale) >= 0.0 and abs(float(s.sun_elevation_deg)) < 90.0
+        assert float(s.sky_scale) >= 0.0
+        assert all(bool(torch.isfinite(getattr(s, k)).all()) for k in ("centres", "g", "albedo", "sun_azimuth_deg"))
+    with pytest.raises(ValueError):
+        FitParameters(("centres", "colour"), 2)
+
+
+def test_no_cloud_target_gives_clear_status(tmp_path):
+    img = np.broadcast_to(np.array([0.01, 0.015, 0.03]), (24, 24, 3)).copy()
+    target = Target(img, np.zeros((24, 24), bool), np.ones((24, 24)), "photo", "empty-sky")
+    res = fit(target, quick(), outdir=tmp_path, progress=False)
+    assert res.status is FitStatus.no_cloud and not res.success
+    assert "no cloud" in res.message and res.status.exit_code == 3
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["status"] == "no_cloud" and "nothing to fit" in rep["message"]
+
+
+def test_nan_gives_clear_status(monkeypatch):
+    from cloudfit.fit import params as params_mod
+
+    target = tiny_target()
+    orig = params_mod.SceneModel.render
+    calls = {"n": 0}
+
+    def bad_render(self, *a, **k):
+        img, alpha, out = orig(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] > 6:
+            img = img * float("nan")
+        return img, alpha, out
+
+    monkeypatch.setattr(params_mod.SceneModel, "render", bad_render)
+    res = fit(target, quick(prune=False, grow=False), progress=False)
+    assert res.status is FitStatus.nan
+    assert "NaN" in res.message and "iteration" in res.message
+    assert res.state is not None and bool(torch.isfinite(res.state.centres).all())
+
+
+def test_divergence_gives_clear_status():
+    target = tiny_target()
+    res = fit(target, quick(lr=50.0, lr_decay=1.0, divergence_factor=1.5, prune=False, grow=False), progress=False)
+    assert res.status is FitStatus.diverged, res.message
+    assert "diverged" in res.message
+    assert math.isfinite(res.loss)
+
+
+@pytest.mark.parametrize("solver", ["adam", "lm"])
+def test_resume_ends_where_uninterrupted_fit_ends(tmp_path, solver):
+    target = tiny_target(4, n=3, size=20, res=16)
+    opts = quick(solver=solver, final_solver=solver, iters=[6, 8] if solver == "adam" else [3, 4], checkpoint_every=2)
+    ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
+    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=5 if solver == "adam" else 4)
+    assert len(killed.history) < len(ref.history)
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()
+    with pytest.raises(CloudfitInputError, match="another fit"):
+        fit(target, quick(lr=0.01), outdir=tmp_path / "run", resume=True, progress=False)
+    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
+    assert resumed.status == ref.status
+    assert resumed.iterations == ref.iterations
+    assert resumed.num_balls == ref.num_balls
+    for k in ("centres", "radii", "densities", "g", "albedo"):
+        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+    assert resumed.loss == pytest.approx(ref.loss, rel=1e-7)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()  # removed once the fit is complete
+
+
+def test_cli_render_target_outputs(tmp_path):
+    """cloudfit render -> cloudfit fit TARGET --scene -> fitted_scene.toml renders again."""
+    import tomli_w
+
+    from cloudfit.cli import main
+    from cloudfit.scene import build_scene, load_scene
+
+    scene = random_cloud_scene(6, n_balls=3, size=24, resolution=16)
+    (tmp_path / "truth.toml").write_text(tomli_w.dumps(scene))
+    assert main(["render", str(tmp_path / "truth.toml"), "-o", str(tmp_path / "t.exr")]) == 0
+    out = tmp_path / "out"
+    rc = main(["fit", str(tmp_path / "t.exr"), "--scene", str(tmp_path / "truth.toml"), "-o", str(out),
+               "--iters", "4,6", "--quiet", "--set", "checkpoint_every=3"])
+    assert rc == 0
+    for name in ("fitted_scene.toml", "fit.exr", "fit.png", "side_by_side.png", "convergence.png", "report.json"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] in ("max_iterations", "converged") and rep["message"]
+    assert "g" in rep["parameters"] and "sigma" in rep["parameters"]["g"]
+    assert rep["iterations"] == 10 and rep["balls"] >= 1
+    st = build_scene(load_scene(out / "fitted_scene.toml"))
+    assert st.metaballs[0].shape[0] == rep["balls"]
+
+
+def test_bad_input_errors(tmp_path):
+    from cloudfit.cli import main
+
+    with pytest.raises(CloudfitInputError, match="unknown fit option"):
+        FitOptions.from_dict({"learning_rate": 0.1})
+    with pytest.raises(CloudfitInputError, match="least-squares"):
+        FitOptions(solver="lm", loss={"ssim": 1.0})
+    with pytest.raises(CloudfitInputError, match="iters"):
+        FitOptions(levels=2, iters=[10])
+    with pytest.raises(CloudfitInputError, match="unknown parameter group"):
+        FitOptions(free=["centres", "colour"])
+    with pytest.raises(CloudfitInputError, match="not found"):
+        load_target(tmp_path / "missing.png")
+    (tmp_path / "x.txt").write_text("hello")
+    with pytest.raises(CloudfitInputError, match="unsupported"):
+        load_target(tmp_path / "x.txt")
+    from PIL import Image
+
+    Image.fromarray(np.full((16, 16, 3), 128, np.uint8)).save(tmp_path / "grey.png")
+    with pytest.raises(CloudfitInputError, match="needs its scene"):
+        load_target(tmp_path / "grey.png", kind="render")
+    with pytest.raises(CloudfitInputError, match="mask file not found"):
+        load_target(tmp_path / "grey.png", mask=tmp_path / "nomask.png")
+    assert main(["fit", str(tmp_path / "missing.jpg"), "-o", str(tmp_path / "o")]) == 2
+    assert main(["fit", "--set", "nonsense=1", "-o", str(tmp_path / "o")]) == 2
+
+
+@pytest.mark.skipif(not (PHOTOS / "ccsn_Cu-N091.jpg").is_file(), reason="shared photos not present")
+def test_photo_target_mask_and_override(tmp_path):
+    t = load_target(PHOTOS / "ccsn_Cu-N091.jpg")
+    assert t.kind == "photo" and max(t.width, t.height) <= 128
+    assert 0.02 < t.cloud_fraction < 0.9 and t.background is not None
+    assert not t.exposure_known
+    from PIL import Image
+
+    m = np.zeros((40, 40), np.uint8)
+    m[10:30, 10:30] = 255
+    m[:, :5] = 128
+    Image.fromarray(m).save(tmp_path / "mask.png")
+    t2 = load_target(PHOTOS / "ccsn_Cu-N091.jpg", mask=tmp_path / "mask.png")
+    assert t2.info["mask"]["method"].startswith("mask file")
+    assert (t2.weight == 0).any() and t2.cloud.any()
