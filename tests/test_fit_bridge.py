@@ -91,6 +91,33 @@ def test_bridge_gradient_and_jvp_match_torch(problem):
     assert _rel(lin(jnp.asarray(t)), J @ t) < TOL
 
 
+def test_bridge_adjoint_check(problem):
+    """<v, J t> = <J^T v, t> holds on the render objective; a model whose custom backward is not
+    differentiable (so double-vjp JVPs would be silently wrong) is refused with a clear error."""
+    from cloudfit.fit.jax_bridge import BridgeAdjointError
+
+    obj, u = problem
+    tf = TorchFunction(obj.residuals, u.numel(), obj.num_residuals(), dtype=torch.float64)
+    assert tf.check_adjoint(u.numpy()) < 1e-9
+
+    class Square(torch.autograd.Function):  # backward computed under no_grad: once differentiable
+        @staticmethod
+        def forward(ctx, x):
+            ctx.save_for_backward(x)
+            return x * x
+
+        @staticmethod
+        def backward(ctx, g):
+            (x,) = ctx.saved_tensors
+            with torch.no_grad():
+                return 2.0 * x * g
+
+    A = torch.tensor([[1.0, 2.0], [0.5, -1.0], [0.3, 0.7]], dtype=torch.float64)
+    bad = TorchFunction(lambda x: Square.apply(A @ x), 2, 3)
+    with pytest.raises(BridgeAdjointError, match="double backward"):
+        bad.check_adjoint(np.array([0.3, -0.2]))
+
+
 def test_bridge_cost_scales_with_parameters(problem):
     """A Jacobian costs P torch JVPs (one double-vjp pass each), independent of the pixel count."""
     obj, u = problem

@@ -295,15 +295,22 @@ def _make_solver(name, objective, u0, options, n_iters):
         from cloudfit.fit.torch_solvers import make_torch_solver
 
         return make_torch_solver(name, objective, u0, options, n_iters)
+    from cloudfit.fit.torch_solvers import make_torch_solver
+
     try:
+        from cloudfit.fit.jax_bridge import BridgeAdjointError
         from cloudfit.fit.jax_solvers import make_jax_solver
     except ImportError as exc:  # pragma: no cover - jax / optimistix not installed
-        from cloudfit.fit.torch_solvers import make_torch_solver
-
         solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
         solver.message = f"optimistix unavailable ({exc}); used torch L-BFGS instead of {name}"
         return solver
-    return make_jax_solver(name, objective, u0, options, n_iters)
+    try:
+        return make_jax_solver(name, objective, u0, options, n_iters)
+    except BridgeAdjointError as exc:
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.fallback = f"{name} -> lbfgs: {exc}"
+        solver.message = f"used torch L-BFGS instead of {name}: {exc}"
+        return solver
 
 
 class _Progress:
@@ -488,6 +495,9 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                         return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
                                          options.solver, history=history, info=info)
             solver_message = solver.message
+            if getattr(solver, "fallback", None):
+                info.setdefault("solver_fallbacks", []).append(dict(stage=stage, reason=solver.fallback))
+                solver_message = f"{solver.fallback.split(':')[0]} (forward mode unavailable, see info); {solver.message}"
             total_evals += objective.evaluations
             u_final = solver.u.detach().clone()
             state = params.unpack(u_final, state).detach()

@@ -55,7 +55,11 @@ import jax.numpy as jnp  # noqa: E402
 from jax.extend.core import Primitive  # noqa: E402
 from jax.interpreters import ad, batching, mlir  # noqa: E402
 
-__all__ = ["TorchFunction", "jax_function", "torch_call_p", "torch_jvp_p", "torch_vjp_p"]
+__all__ = ["TorchFunction", "BridgeAdjointError", "jax_function", "torch_call_p", "torch_jvp_p", "torch_vjp_p"]
+
+
+class BridgeAdjointError(RuntimeError):
+    """The torch model's JVPs (double backward) disagree with its VJPs: forward mode is unavailable."""
 
 
 class TorchFunction:
@@ -72,7 +76,7 @@ class TorchFunction:
                  dtype: torch.dtype = torch.float64, on_value: Callable | None = None):
         self.fn, self.n_in, self.n_out, self.dtype = fn, int(n_in), int(n_out), dtype
         self.on_value = on_value
-        self.stats = dict(values=0, graphs=0, jvps=0, vjps=0, jacobians=0)
+        self.stats: dict = dict(values=0, graphs=0, jvps=0, vjps=0, jacobians=0)
         self._key: bytes | None = None
         self._value: np.ndarray | None = None
         self._graph: tuple | None = None  # (x, y)
@@ -145,7 +149,10 @@ class TorchFunction:
     def _second(self, u: np.ndarray, key: bytes):
         x, y = self._first(u, key)
         if self._double is None:
-            w = torch.zeros_like(y, requires_grad=True)
+            # J^T w is linear in w, so any w gives the same d<J^T w, t>/dw = J t; ones rather than
+            # zeros, because a zero cotangent makes iterative adjoint solves inside the model (e.g.
+            # a conjugate-gradient backward) degenerate
+            w = torch.ones_like(y).requires_grad_(True)
             (gx,) = torch.autograd.grad(y, x, w, create_graph=True, allow_unused=True)
             if gx is None:
                 gx = torch.zeros_like(x)
@@ -165,6 +172,33 @@ class TorchFunction:
             out[i] = 0.0 if jt is None else jt.detach().to(torch.float64).cpu().numpy()
             self.stats["jvps"] += 1
         return out
+
+    def check_adjoint(self, u, seed: int = 0, rtol: float = 1e-4) -> float:
+        """Check <v, J t> = <J^T v, t> for random t, v at u (one JVP, one VJP) and return the
+        relative mismatch; raises ``BridgeAdjointError`` above ``rtol``. The JVP goes through torch's
+        double backward: a custom autograd Function whose backward is not itself differentiable
+        (computed under no_grad) gives a wrong JVP silently, and this catches it."""
+        u, key = self._point(u)
+        rng = np.random.default_rng(seed)
+        t = rng.standard_normal(self.n_in)
+        v = rng.standard_normal(self.n_out)
+        saved = self._jac
+        self._select(key)
+        self._jac = None
+        jt = self._jvp_columns(u, key, t[None])[0]
+        x, y = self._first(u, key)
+        (g,) = torch.autograd.grad(y, x, torch.tensor(v, dtype=self.dtype), retain_graph=True, allow_unused=True)
+        jtv = np.zeros(self.n_in) if g is None else g.detach().to(torch.float64).cpu().numpy()
+        self._jac = saved
+        a, b = float(v @ jt), float(jtv @ t)
+        err = abs(a - b) / max(abs(a), abs(b), 1e-300)
+        self.stats["adjoint_check"] = err
+        if err > rtol:
+            raise BridgeAdjointError(
+                f"the forward model's double backward is not exact here (<v, J t> = {a:.6g} but <J^T v, t> = {b:.6g}, "
+                f"relative mismatch {err:.2g}): some torch autograd.Function's backward is not differentiable, so "
+                f"JVPs by the double-vjp trick would be wrong; use a reverse-mode solver (adam, lbfgs, bfgs)")
+        return err
 
     def jacobian(self, u) -> np.ndarray:
         """The Jacobian J (N, P) at u, by P double-vjp JVPs (cached)."""

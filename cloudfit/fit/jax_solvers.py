@@ -11,6 +11,11 @@ materialises it with one batched host call (P double-vjp JVPs in torch), the Dog
 ``J^T r`` goes through the JVP primitive's transpose (one torch VJP). BFGS asks for
 ``autodiff_mode="bwd"``: linearise + transpose = one torch reverse pass per gradient.
 
+Before a least-squares solver starts, the bridge checks the adjoint identity <v, J t> = <J^T v, t>
+once (one JVP, one VJP): if the forward model's double backward is not exact (a custom autograd
+Function with a non-differentiable backward), it raises ``BridgeAdjointError`` and the fit loop
+falls back to L-BFGS for that stage, saying so in the solver message.
+
 The solvers are stepped from Python (``solver.init`` / ``step`` / ``terminate``, each jitted once
 per stage with ``equinox.filter_jit``), so the fit loop can record the loss, checkpoint the
 solver state (its array leaves) and resume, exactly like the torch solvers. ``message`` is
@@ -74,6 +79,9 @@ class OptimistixSolver(StageSolver):
             self.solver = cls(rtol=options.rtol, atol=options.atol)
             self.opts = {"jac": "fwd"}
             f_struct = jax.ShapeDtypeStruct((N,), jnp.float64)
+        if kind != "bfgs":
+            # forward mode goes through torch's double backward: check it is exact before trusting it
+            self.tf.check_adjoint(self.u.numpy())
         self.fn = fn
         self.y = jnp.asarray(self.u.numpy())
         self.tags = frozenset()
