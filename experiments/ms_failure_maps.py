@@ -12,7 +12,8 @@ Sweeps: one at a time around the base (tau 10, HG g 0.85, albedo 0.99): tau in (
 diffusion, reference_pattern+diffusion, auto. The error is (renderer - MC) / MC of the total sun
 radiance of the centre pixel; also the MC's per-order fractions (paper's claim check).
 
-Usage: OMP_NUM_THREADS=2 python experiments/ms_failure_maps.py [run|plot]
+Usage: OMP_NUM_THREADS=2 python experiments/ms_failure_maps.py [run|rerender|plot]
+(rerender: recompute the renderer's columns against the stored MC after a renderer change)
 """
 
 from __future__ import annotations
@@ -151,6 +152,32 @@ def run():
         write(rows)
 
 
+def rerender():
+    """Recompute the renderer's columns of every stored row against its stored MC (after a change
+    to the renderer; the MC columns are kept: they do not depend on the renderer)."""
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    grid = slab_grid()
+    rows = list(csv.DictReader(open(CSV)))
+    views = {v[0]: v for v in VIEWS}
+    cache = {}
+    for row in rows:
+        tau, g, albedo = float(row["tau"]), float(row["g"]), float(row["albedo"])
+        _, mu, phi = views[row["view"]]
+        key = (tau, g, albedo, row["view"])
+        r = cache.get(key) or renderer_values(tau, g, albedo, mu, phi, grid)
+        cache[key] = r
+        tot = float(row["mc_total"])
+        row.update(ren_single=r["single"], ren_o2=r["o2"], ren_o3=r["o3"], ren_beyond=r["beyond"],
+                   ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_share_beyond=r["share_beyond"])
+        for m in METHODS:
+            row[f"err_{m}"] = (r[m] - tot) / tot
+        for o, k in ((1, "single"), (2, "o2"), (3, "o3")):
+            row[f"err_o{o}"] = (r[k] - float(row[f"mc_o{o}"])) / float(row[f"mc_o{o}"])
+        print(row["sweep"], tau, row["view"], " ".join(f"{m}={100 * row[f'err_{m}']:+.0f}%" for m in METHODS),
+              flush=True)
+    write([{k: _num(v) for k, v in r.items()} for r in rows])
+
+
 def write(rows):
     os.makedirs(os.path.dirname(CSV), exist_ok=True)
     with open(CSV, "w", newline="") as f:
@@ -219,4 +246,4 @@ def plot():
 
 
 if __name__ == "__main__":
-    {"run": run, "plot": plot}[sys.argv[1] if len(sys.argv) > 1 else "run"]()
+    {"run": run, "plot": plot, "rerender": rerender}[sys.argv[1] if len(sys.argv) > 1 else "run"]()

@@ -18,10 +18,10 @@ Stage "fov": error of the central-ray view direction at the edges of 20 and 60 d
 
 Stage "plot": docs/data/ms_speed_accuracy.csv -> docs/img/ms_speed_accuracy.png.
 
-Usage (2 threads):
-  OMP_NUM_THREADS=2 python experiments/ms_speed_accuracy.py mc --W 32 --batches 12 --spp 64 --seed0 1000 --out /tmp/mc_a.pt
-  OMP_NUM_THREADS=2 python experiments/ms_speed_accuracy.py render --mc /tmp/mc_a.pt,/tmp/mc_b.pt
-  OMP_NUM_THREADS=2 python experiments/ms_speed_accuracy.py timing
+Usage (1 torch thread by default, --threads N):
+  python experiments/ms_speed_accuracy.py mc --W 32 --batches 12 --spp 64 --seed0 1000 --out /tmp/mc_a.pt
+  python experiments/ms_speed_accuracy.py render --mc /tmp/mc_a.pt,/tmp/mc_b.pt
+  python experiments/ms_speed_accuracy.py timing
   python experiments/ms_speed_accuracy.py plot
 """
 
@@ -47,6 +47,7 @@ from forward.render import RenderSettings, render  # noqa: E402
 
 CSV = os.path.join(ROOT, "docs", "data", "ms_speed_accuracy.csv")
 PNG = os.path.join(ROOT, "docs", "img", "ms_speed_accuracy.png")
+FOV_CSV = os.path.join(ROOT, "docs", "data", "ms_fov.csv")
 BLOCK = 4
 
 
@@ -132,7 +133,7 @@ def configs():
 
 
 def stage_render(a):
-    torch.set_num_threads(2)
+    torch.set_num_threads(ARGS.threads)
     B, mc_times, spp, alpha = load_mc(a.mc.split(","))
     nb, H, W, _ = B.shape
     Bb = torch.stack([blocks(b) for b in B])  # (nb, h, w)
@@ -217,7 +218,7 @@ def write_csv(rows, images, B, alpha, path=None):
 
 def stage_timing(a):
     """96^3 / 128^2, preset sky (constant), auto + 26 sky elements: forward, forward+backward."""
-    torch.set_num_threads(2)
+    torch.set_num_threads(ARGS.threads)
     from forward.grid import DensityGrid
     from forward.metaballs import voxelize_metaballs
 
@@ -247,16 +248,18 @@ def stage_fov(a):
     orders >= 2 with those of a narrow (2 deg, 3x3) camera at the same position whose central ray is
     that pixel's ray (so its pattern and diffusion flux use the right view direction). First order is
     exact per ray in both. Grid 48^3, ms_downsample 2, hybrid and diffusion."""
-    torch.set_num_threads(2)
+    torch.set_num_threads(ARGS.threads)
     from forward.camera import PinholeCamera
 
     sky = ConstantSky(torch.zeros(3))
+    rows = []
     for fov, dist in ((20.0, 9.1), (60.0, 2.9)):
         pos = [0.0, -dist, 1.2]
         S = scene(48, 32, fov=fov, position=pos)
         cam = S.camera
         o, d = cam.generate_rays()
-        for method, keys in (("reference_pattern+diffusion", ("sun_order2", "sun_order3", "sun_beyond_3rd")),
+        for method, keys in (("reference_pattern", ("sun_order2", "sun_order3")),
+                             ("reference_pattern+diffusion", ("sun_order2", "sun_order3", "sun_beyond_3rd")),
                              ("diffusion", ("sun_diffusion",))):
             wide = render(S.density, S.medium, S.sun, sky, cam, RenderSettings(multiple_scattering=method))
             ms_w = sum(wide.components[k] for k in keys).mean(-1)
@@ -280,10 +283,15 @@ def stage_fov(a):
                 tot_n = sum(v for k, v in nr.components.items() if k.startswith("sun_")).mean(-1)[1, 1]
                 view_c = (cam.look_at - cam.position) / (cam.look_at - cam.position).norm()
                 ang = math.degrees(math.acos(float((dd / dd.norm() * view_c).sum().clamp(-1, 1))))
-                print(dict(fov=fov, method=method, pixel=(i, j), off_axis_deg=round(ang, 1),
-                           ms_wide=float(ms_w[i, j]), ms_exact_dir=float(ms_n),
-                           ms_rel_err=round(float(ms_w[i, j] / ms_n - 1), 4),
-                           total_rel_err=round(float((ms_w[i, j] - ms_n) / tot_n), 4)), flush=True)
+                rows.append(dict(fov=fov, method=method, pixel=f"{i},{j}", off_axis_deg=round(ang, 1),
+                                 ms_wide=float(ms_w[i, j]), ms_exact_dir=float(ms_n),
+                                 ms_rel_err=round(float(ms_w[i, j] / ms_n - 1), 4),
+                                 total_rel_err=round(float((ms_w[i, j] - ms_n) / tot_n), 4)))
+                print(rows[-1], flush=True)
+    with open(FOV_CSV, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
 
 
 def stage_plot(a):
@@ -333,6 +341,7 @@ if __name__ == "__main__":
     p.add_argument("--out", default="/tmp/ms_mc.pt")
     p.add_argument("--mc", default="/tmp/ms_mc.pt")
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: reproducible timings on a shared machine)")
     p.add_argument("--families", default="", help="comma-separated family prefixes to run (default all)")
     p.add_argument("--csv", default=CSV)
     p.add_argument("--skip", default="", help="comma-separated config labels to leave out")

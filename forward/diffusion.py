@@ -16,10 +16,15 @@ comes back in: outgoing flux = phi / 2 at the face). The radiance source towards
 
     J_ms = albedo / (4 pi) * (phi - 3 g_m F . r),   F = -D grad phi,
 
-clamped at 0. Measured against the Monte Carlo reference on slabs (albedo 0.99, HG 0.85, sun at 60
-degrees; docs/multiple-scattering.md): orders >= 2 within ~5-35 % at tau = 30, 1.6-2.2x too bright in
-reflection at tau = 10, and far off at tau = 2 (too bright in reflection, 4x too dark in forward
-transmission), where diffusion does not hold. The linear system is symmetric positive definite and solved by Jacobi-preconditioned
+clamped at 0, with F the flux of the discrete operator's faces (Marshak flux on faces to clear air)
+and r each ray-march sample's own ray direction (``diffusion_source`` returns phi and F). The
+isotropic part also carries the first diffuse scattering of the forward-peak-scattered beam (see
+``diffusion_source``). Measured against the Monte Carlo reference on slabs (albedo 0.99, HG 0.85, sun
+at 60 degrees; docs/multiple-scattering.md): reflected and transmitted fluxes of orders >= 2 within
+1-8 % at tau 10-30 (tests/test_diffusion.py); reflected radiance of orders >= 2 -17 % to +34 % by
+view direction at tau 5-50 (a P1 field cannot follow the azimuthal shape of the reflected light);
+far off in forward transmission at tau <= 5 and in thin clouds, where diffusion does not hold.
+The linear system is symmetric positive definite and solved by Jacobi-preconditioned
 conjugate gradients; gradients use the adjoint solve (one more CG solve), not unrolled iterations.
 """
 
@@ -135,20 +140,51 @@ def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
     return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol)
 
 
-def diffusion_multiple_scattering(
+def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
+    """Diffuse flux F = -D grad phi at cell centres, (3, nx, ny, nz): per axis the mean of the two face
+    fluxes of the discrete operator (harmonic-mean D between cloud cells, the Marshak flux phi_c / 2
+    (exactly 2 D phi_c / (4 D + h)) on faces to clear air), so that F is the flux the solve itself
+    balances. (A central difference across a cloud/clear-air face would take phi = 0 outside and
+    overestimate the escaping flux several times in the surface cells, where reflected light comes
+    from.)"""
+    out = []
+    phi_c = phi * cloud
+    for axis in range(3):
+        h = spacing[axis]
+        k = _face_coeff(D, cloud, axis, h)
+        pp = _pad_axis(phi_c, axis)
+        n = phi.shape[axis] + 1
+        flux = -k * (pp.narrow(axis, 1, n) - pp.narrow(axis, 0, n)) / h
+        out.append(0.5 * (flux.narrow(axis, 0, phi.shape[axis]) + flux.narrow(axis, 1, phi.shape[axis])) * cloud)
+    return torch.stack(out, 0)
+
+
+def diffusion_source(
     extinction: torch.Tensor,
     sun_transmittance: torch.Tensor,
     spacing,
-    sun_direction: torch.Tensor,
-    view_direction: torch.Tensor,
     albedo,
     mean_cosine,
     max_iter: int = 400,
     tol: float = 1e-6,
     min_extinction: float | None = None,
     source_is_reduced: bool = False,
+    direct: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict]:
-    """J_ms (nx, ny, nz): source of all orders >= 2 towards the camera, per unit sun irradiance.
+    """The orders >= 2 as a directional source (4, nx, ny, nz), per unit sun irradiance: channel 0 is
+    the isotropic part, channels 1-3 the vector albedo 3 g_m F / (4 pi), so that the radiance source
+    towards the eye along a ray of direction r (from the eye) is
+
+        J(r) = src[0] - src[1:4] . r        (clamp at 0; ``evaluate_directional``).
+
+    The isotropic part is albedo / (4 pi) (phi + (1 - g_m) (T_reduced - T)): the diffuse light, and
+    the first diffuse scattering of the light that the similarity scaling keeps in the beam after
+    one or more forward-peak scatterings (T_reduced - T; the beam's unscattered part T is the exact
+    first order, computed per ray elsewhere). ``direct`` is T (defaults to ``sun_transmittance``
+    unless ``source_is_reduced``, where it must be given to include the term).
+
+    Keeping the vector lets every ray-march sample use its own ray direction (no central-ray
+    approximation for wide fields of view) from one solve.
 
     With ``source_is_reduced`` the ``sun_transmittance`` argument is taken as the already
     similarity-scaled incident light (used for sky light: sum over elements of E_l t_l^(1 - a g_m))."""
@@ -173,15 +209,38 @@ def diffusion_multiple_scattering(
     Q = albedo * (1 - gm) * sigma * reduced_beam
     b = Q * cloud
     phi = solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter, tol)
-    # flux F = -D grad phi + 3 D Q1 (central differences at cells)
-    r = view_direction / view_direction.norm()
-    f_dot_r = 0
-    for axis in range(3):
-        pad = [0, 0] * 3
-        pad[2 * (2 - axis)] = 1
-        pad[2 * (2 - axis) + 1] = 1
-        pp = F.pad(phi, pad)
-        grad = (pp.narrow(axis, 2, phi.shape[axis]) - pp.narrow(axis, 0, phi.shape[axis])) / (2 * spacing[axis])
-        f_dot_r = f_dot_r + (-D * grad) * cloud * r[axis]
-    J = albedo / (4 * math.pi) * (phi - 3 * gm * f_dot_r)
-    return J.clamp_min(0.0), dict(_Solve.last_info)
+    flux = face_fluxes(D, phi, spacing, cloud)
+    scale = albedo / (4 * math.pi)
+    if direct is None and not source_is_reduced:
+        direct = sun_transmittance
+    iso = phi if direct is None else phi + (1 - gm) * (reduced_beam - direct).clamp_min(0.0) * cloud
+    src = torch.cat([(scale * iso)[None], scale * 3 * gm * flux], 0)
+    return src, dict(_Solve.last_info)
+
+
+def evaluate_directional(src: torch.Tensor, ray_direction: torch.Tensor) -> torch.Tensor:
+    """J = src[..., 0] - src[..., 1:4] . r, clamped at 0, for per-sample sources (..., 4) and ray
+    directions (..., 3) (unit, from the eye)."""
+    return (src[..., 0] - (src[..., 1:4] * ray_direction).sum(-1)).clamp_min(0.0)
+
+
+def diffusion_multiple_scattering(
+    extinction: torch.Tensor,
+    sun_transmittance: torch.Tensor,
+    spacing,
+    sun_direction: torch.Tensor,
+    view_direction: torch.Tensor,
+    albedo,
+    mean_cosine,
+    max_iter: int = 400,
+    tol: float = 1e-6,
+    min_extinction: float | None = None,
+    source_is_reduced: bool = False,
+) -> tuple[torch.Tensor, dict]:
+    """J_ms (nx, ny, nz): source of all orders >= 2 towards a camera whose rays all have direction
+    ``view_direction`` (``diffusion_source`` evaluated at one direction; ``sun_direction`` is not
+    needed, the sun enters through ``sun_transmittance``)."""
+    src, info = diffusion_source(extinction, sun_transmittance, spacing, albedo, mean_cosine, max_iter, tol,
+                                 min_extinction, source_is_reduced)
+    r = (view_direction / view_direction.norm()).to(src.dtype)
+    return evaluate_directional(src.movedim(0, -1), r), info

@@ -4,7 +4,7 @@ Methods:
 * ``reference_pattern``: the paper's 2nd + 3rd order by the reference pattern (as written).
 * ``diffusion``: all orders >= 2 from the diffusion solve (``forward.diffusion``).
 * ``reference_pattern+diffusion``: the pattern's 2nd + 3rd order plus the diffusion's estimate of
-  what lies beyond them, max(J_diffusion - (J2 + J3), 0) per voxel.
+  what lies beyond them, max(J_diffusion - (J2 + J3), 0) per ray-march sample.
 * ``auto``: builds the pattern, estimates the energy left beyond 3rd order from the ratio of the
   cloud's 3rd to 2nd order (a geometric tail q^4/(1-q) of the order series with q = E3/E2, relative
   to E1 + E2 + E3 + tail) and adds the diffusion only when that share exceeds 5 %; it reports which.
@@ -12,8 +12,14 @@ Methods:
 Everything is computed on a grid ``ms_downsample`` times coarser than the density grid (multiple
 scattering is smooth) and interpolated back trilinearly to the voxel centres.
 
-The view direction is the camera's central ray; for wide fields of view this is an approximation
-(the phase angle at the last scattering varies across the image; see docs/multiple-scattering.md).
+View direction: the diffusion's source is kept as phi and the flux vector (4 channels, see
+``forward.diffusion.diffusion_source``) and evaluated with every ray-march sample's own ray
+direction. The reference pattern is built for the camera's central ray, as in the paper; for wide
+fields of view this is an approximation (the phase angle at the last scattering varies across the
+image; measured in docs/multiple-scattering.md).
+
+Sources are (C, nx, ny, nz): C = 1 for a source already evaluated towards the camera, C = 4 for a
+directional one; ``sources_at_samples`` turns the interpolated channels into per-sample values.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from forward.diffusion import diffusion_multiple_scattering
+from forward.diffusion import diffusion_source, evaluate_directional
 from forward.grid import GridSpec, sample_grid
 from forward.phase import mean_cosine, phase_function
 from forward.reference_pattern import apply_reference_pattern, build_reference_pattern
@@ -39,10 +45,30 @@ def downsample(field: torch.Tensor, spec: GridSpec, factor: int) -> tuple[torch.
     return coarse, GridSpec(spec.lower, upper, tuple(coarse.shape))
 
 
+def downsample_seen_by_scatterers(field: torch.Tensor, extinction: torch.Tensor, spec: GridSpec,
+                                  factor: int) -> torch.Tensor:
+    """Extinction-weighted box average sum(sigma f) / sum(sigma) of a lighting field (e.g. the sun's
+    transmittance), so that coarse sigma x coarse f = the box average of sigma f: the light that the
+    fine cells actually scatter. (A plain average of the transmittance over a cell that straddles the
+    cloud's surface mixes the clear air's T = 1 with the thick cloud's small T and overestimates the
+    scattered light several times: measured R = 1.09 (!) for a tau-100 slab at ms_downsample 2.)
+    Cells without extinction take the plain average."""
+    if factor == 1:
+        return field
+    num, _ = downsample(extinction * field, spec, factor)
+    den, _ = downsample(extinction, spec, factor)
+    plain, _ = downsample(field, spec, factor)
+    ok = den > 1e-12 * den.max().clamp_min(1e-30)
+    return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), plain)
+
+
 def upsample(coarse: torch.Tensor, coarse_spec: GridSpec, spec: GridSpec) -> torch.Tensor:
+    """Trilinear interpolation of a coarse (nx, ny, nz) or (C, nx, ny, nz) field to ``spec``'s voxel
+    centres (same layout)."""
     if coarse_spec == spec:
         return coarse
-    return sample_grid(coarse, coarse_spec, spec.voxel_centres(coarse.device, coarse.dtype))
+    out = sample_grid(coarse, coarse_spec, spec.voxel_centres(coarse.device, coarse.dtype))
+    return out if coarse.dim() == 3 else out.movedim(-1, 0)
 
 
 def _float(x) -> float:
@@ -50,15 +76,17 @@ def _float(x) -> float:
 
 
 def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_direction, camera, settings):
-    """Per-voxel sources of the orders >= 2, radiance per unit sun irradiance, (nx, ny, nz) each, keyed
-    "sun_order2", "sun_order3" (pattern), "sun_beyond_3rd" (diffusion on top of the pattern) or
-    "sun_diffusion" (diffusion alone); and an info dict saying what was done."""
+    """Per-voxel sources of the orders >= 2, radiance per unit sun irradiance, (C, nx, ny, nz) each,
+    keyed "sun_order2", "sun_order3" (pattern, C = 1), "sun_beyond_3rd" (the diffusion's directional
+    source, C = 4; ``sources_at_samples`` subtracts the pattern's orders from it) or "sun_diffusion"
+    (diffusion alone, C = 4); and an info dict saying what was done."""
     method = settings.multiple_scattering
     info: dict[str, object] = {"multiple_scattering": method}
     view = camera.look_at - camera.position
     view = (view / view.norm()).to(extinction.dtype)
     sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)
-    trans_c, _ = downsample(torch.exp(-tau_sun), spec, settings.ms_downsample)
+    sun_t = torch.exp(-tau_sun)
+    trans_c = downsample_seen_by_scatterers(sun_t, extinction, spec, settings.ms_downsample)
     info["ms_grid"] = list(cspec.shape)
     cloud = sigma_c > 1e-3 * sigma_c.max().clamp_min(1e-30)
     mean_ext = _float(sigma_c[cloud].mean()) if bool(cloud.any()) else 0.0
@@ -75,9 +103,9 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         j2, j3 = apply_reference_pattern(sigma_c, trans_c, cspec.spacing, pattern, settings.pattern_paths,
                                          settings.pattern_seed)
         info["pattern"] = {k: v for k, v in pattern.stats.items()}
-        parts["sun_order2"] = j2
+        parts["sun_order2"] = j2[None]
         if pattern.weight3.numel():
-            parts["sun_order3"] = j3
+            parts["sun_order3"] = j3[None]
     use_diffusion = method in ("diffusion", "reference_pattern+diffusion")
     if method == "auto":
         # energy of each order in the view direction over the whole cloud
@@ -92,13 +120,28 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         info["chosen"] = "reference_pattern+diffusion" if use_diffusion else "reference_pattern"
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)
-        jd, dinfo = diffusion_multiple_scattering(sigma_c, trans_c, cspec.spacing, sun_direction, view, medium.albedo, gm)
+        # the similarity-scaled beam T^(1 - albedo g_m), averaged as the scatterers see it
+        albedo = torch.as_tensor(medium.albedo, dtype=sigma_c.dtype)
+        reduced = torch.exp(-(1 - albedo * gm) * tau_sun.clamp_min(0.0))
+        reduced_c = downsample_seen_by_scatterers(reduced, extinction, spec, settings.ms_downsample)
+        jd, dinfo = diffusion_source(sigma_c, reduced_c, cspec.spacing, medium.albedo, gm, source_is_reduced=True,
+                                     direct=trans_c)
         info["diffusion"] = dinfo
-        if method == "diffusion":
-            parts["sun_diffusion"] = jd
-        else:
-            parts["sun_beyond_3rd"] = (jd - sum(parts.values())).clamp_min(0.0)
+        parts["sun_diffusion" if method == "diffusion" else "sun_beyond_3rd"] = jd
     return {k: upsample(v, cspec, spec) for k, v in parts.items()}, info
+
+
+def sources_at_samples(values: dict[str, torch.Tensor], ray_direction: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-sample source values (S,) from interpolated source channels (S, C) (C = 1, or 4 for a
+    directional source evaluated with the sample's ray direction (S, 3)); "sun_beyond_3rd" becomes
+    max(J_diffusion - J2 - J3, 0). Everything is clamped at 0."""
+    out = {}
+    for name, v in values.items():
+        out[name] = evaluate_directional(v, ray_direction) if v.shape[-1] == 4 else v[..., 0].clamp_min(0.0)
+    if "sun_beyond_3rd" in out:
+        lower = sum(out[k] for k in ("sun_order2", "sun_order3") if k in out)
+        out["sun_beyond_3rd"] = (out["sun_beyond_3rd"] - lower).clamp_min(0.0)
+    return out
 
 
 def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, settings) -> tuple[torch.Tensor, dict]:
@@ -108,7 +151,7 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     Source per voxel: albedo (1 - g_m) sigma sum_l t_l^(1 - albedo g_m) E_l, with E_l the RGB
     irradiance of sky element l and t_l the cloud's transmittance towards it (similarity scaling as
     for the sun). Returns (3, nx, ny, nz) radiance and info."""
-    from forward.diffusion import diffusion_multiple_scattering
+    from forward.diffusion import diffusion_source, evaluate_directional
     from forward.sky_light import as_radiance_function, element_intensities, element_transmittances, sky_elements
 
     import math
@@ -129,7 +172,6 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
         # the diffusion code takes a sun transmittance T and builds its source from T^(1 - albedo g_m);
         # hand it the element-weighted equivalent so that the source is sum_l E_l t_l^(1 - albedo g_m)
         weighted = (irradiance[:, c].reshape(-1, 1, 1, 1) * t.clamp_min(1e-30) ** (1 - torch.as_tensor(medium.albedo, dtype=dtype) * gm)).sum(0)
-        j, info = diffusion_multiple_scattering(sigma_c, weighted, cspec.spacing, -view, view, medium.albedo, gm,
-                                                source_is_reduced=True)
+        j, info = diffusion_source(sigma_c, weighted, cspec.spacing, medium.albedo, gm, source_is_reduced=True)
         out.append(upsample(j, cspec, spec))
     return torch.stack(out, 0), info

@@ -173,9 +173,9 @@ def render(
 
         higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings)
         info.update(ms_info)
-        for name, source_field in higher.items():
-            channels.append(source_field)
-            names.append(name)
+        for name, source_field in higher.items():  # (C, nx, ny, nz): C = 1, or 4 for a directional source
+            channels.extend(list(source_field))
+            names.extend([name] * source_field.shape[0])
         lap("multiple_scattering")
 
     # sky light on the cloud (paper eq. 7), an RGB source per voxel
@@ -190,9 +190,9 @@ def render(
         if uses_diffusion:
             from forward.orders import sky_higher_order_source
 
-            sky_ms, _ = sky_higher_order_source(extinction, spec, medium, sky, camera, settings)
-            channels.extend(list(sky_ms))
-            names.extend(["skyms_r", "skyms_g", "skyms_b"])
+            sky_ms, _ = sky_higher_order_source(extinction, spec, medium, sky, camera, settings)  # (3, 4, ...)
+            channels.extend(list(sky_ms.flatten(0, 1)))
+            names.extend(["sky_multiple"] * 12)
             lap("sky_multiple_scattering")
 
     voxel_data = torch.stack(channels, 0)
@@ -218,17 +218,25 @@ def render(
     single = albedo * phase * torch.exp(-values[:, 1].clamp_min(0.0))  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
-    for k, name in enumerate(names):
-        if name.startswith("sun_"):
-            sources.append(values[:, k, None].clamp_min(0.0) * irradiance)
+    sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_")))
+    if sun_names:
+        from forward.orders import sources_at_samples
+
+        channel_index = {n: [k for k, m in enumerate(names) if m == n] for n in sun_names}
+        per_sample = sources_at_samples({n: values[:, channel_index[n]] for n in sun_names}, ray_dir)
+        for name in sun_names:
+            sources.append(per_sample[name][:, None] * irradiance)
             comp_names.append(name)
     if "sky_r" in names:
         k = names.index("sky_r")
         sources.append(values[:, k : k + 3].clamp_min(0.0))
         comp_names.append("sky_light")
-    if "skyms_r" in names:
-        k = names.index("skyms_r")
-        sources.append(values[:, k : k + 3].clamp_min(0.0))
+    if "sky_multiple" in names:
+        from forward.diffusion import evaluate_directional
+
+        k = names.index("sky_multiple")
+        sky_ms = values[:, k : k + 12].reshape(-1, 3, 4)
+        sources.append(evaluate_directional(sky_ms, ray_dir[:, None, :]))
         comp_names.append("sky_multiple")
     source = torch.cat(sources, 1)  # (S, 3 * n_components)
     radiance_parts, transmittance, weight = composite(samples, sigma * samples.length, source)
