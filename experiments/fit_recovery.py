@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="fit option override key=value")
     ap.add_argument("--out", default=str(ROOT / "docs" / "data" / "fit_recovery.csv"))
     ap.add_argument("--keep", help="directory for each fit's outputs (optional)")
+    ap.add_argument("--multiple-scattering", default="none",
+                    help="render.multiple_scattering of the targets (and so of the fits), e.g. diffusion")
     ap.add_argument("--albedo-known", action="store_true",
                     help="variant: the albedo is held at the truth (not free); g and the balls are fitted")
     args = ap.parse_args(argv)
@@ -59,7 +61,7 @@ def main(argv=None) -> int:
         out = out.with_name("fit_recovery_albedo_known.csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     for seed in parse_seeds(args.seeds):
-        scene = random_cloud_scene(seed, size=128, resolution=64)
+        scene = random_cloud_scene(seed, size=128, resolution=64, multiple_scattering=args.multiple_scattering)
         target = render_scene_target(scene, name=f"random{seed}")
         run_opts = opts
         if args.albedo_known:

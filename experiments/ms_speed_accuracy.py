@@ -209,9 +209,10 @@ def write_csv(rows, images, B, alpha, path=None):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["family", "label", "res", "time_s", "rel_rmse", "mc_floor", "rel_rmse_8x8",
-                                          "mc_floor_8x8", "note"])
+                                          "mc_floor_8x8", "block", "image", "note"])
         w.writeheader()
         for r in rows:
+            r = dict(r, block=BLOCK, image=f"{alpha.shape[1]}x{alpha.shape[0]}")
             w.writerow({k2: (f"{v:.5g}" if isinstance(v, float) else v) for k2, v in r.items()})
         torch.save(dict(images=images, mc=B.mean(0), alpha=alpha), path + ".images.pt")
 
@@ -321,8 +322,9 @@ def stage_plot(a):
     ax.axhline(0.05, color="red", ls="--", lw=1, label="5 % target")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("wall time (s, 2 CPU threads, 32x32 px)")
-    ax.set_ylabel("relative RMSE vs MC (4x4 blocks, alpha>0.5)")
+    blk, img = rows[-1].get("block", "4"), rows[-1].get("image", "32x32")
+    ax.set_xlabel(f"wall time (s, 1 CPU thread, {img} px)")
+    ax.set_ylabel(f"relative RMSE vs MC ({blk}x{blk}-pixel blocks, alpha>0.5)")
     ax.set_title("Cumulus 96^3: multiple-scattering methods, error vs time")
     ax.legend(fontsize=7, loc="best")
     ax.grid(True, which="both", alpha=0.3)
@@ -345,6 +347,8 @@ if __name__ == "__main__":
     p.add_argument("--families", default="", help="comma-separated family prefixes to run (default all)")
     p.add_argument("--csv", default=CSV)
     p.add_argument("--skip", default="", help="comma-separated config labels to leave out")
+    p.add_argument("--block", type=int, default=4, help="block size (pixels) of the main metric (rel_rmse)")
     a = p.parse_args()
     ARGS = a
+    BLOCK = a.block
     {"mc": stage_mc, "render": stage_render, "timing": stage_timing, "fov": stage_fov, "plot": stage_plot}[a.stage](a)

@@ -62,16 +62,24 @@ def _face_coeff(D: torch.Tensor, cloud: torch.Tensor, axis: int, h: float) -> to
 
 def apply_operator(D: torch.Tensor, sigma_a: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
     """(A phi) = -div(D grad phi) + sigma_a phi on the cloud cells, with clear-air cells held at phi = 0
-    (identity rows), on (nx, ny, nz). Symmetric positive definite."""
+    (identity rows); D, sigma_a, cloud (nx, ny, nz), phi (..., nx, ny, nz) (leading dims: several
+    right-hand sides). Symmetric positive definite."""
+    return _apply(_face_coeffs(D, cloud, spacing), sigma_a, phi, spacing, cloud)
+
+
+def _face_coeffs(D, cloud, spacing) -> list[torch.Tensor]:
+    """The three axes' face coefficients divided by h^2 (constant during a solve)."""
+    return [_face_coeff(D, cloud, axis, spacing[axis]) / spacing[axis] ** 2 for axis in range(3)]
+
+
+def _apply(ks, sigma_a, phi, spacing, cloud):
     phi_c = phi * cloud
     out = cloud * sigma_a * phi_c + (1 - cloud) * phi
     for axis in range(3):
-        h = spacing[axis]
-        k = _face_coeff(D, cloud, axis, h)
         pp = _pad_axis(phi_c, axis)
-        n = phi.shape[axis] + 1
-        flux = -k * (pp.narrow(axis, 1, n) - pp.narrow(axis, 0, n)) / h
-        out = out + cloud * (flux.narrow(axis, 1, phi.shape[axis]) - flux.narrow(axis, 0, phi.shape[axis])) / h
+        n, ax = cloud.shape[axis], axis - 3
+        flux = ks[axis] * (pp.narrow(ax, 0, n + 1) - pp.narrow(ax, 1, n + 1))  # h x (flux / h) / h
+        out = out + cloud * (flux.narrow(ax, 1, n) - flux.narrow(ax, 0, n))
     return out
 
 
@@ -84,27 +92,36 @@ def _diagonal(D: torch.Tensor, sigma_a: torch.Tensor, spacing, cloud: torch.Tens
 
 
 def conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
-    """Jacobi-preconditioned CG for A x = b; returns (x, iterations, relative residual)."""
+    """Jacobi-preconditioned CG for A x = b, b (..., nx, ny, nz): every leading index is an independent
+    right-hand side with its own CG coefficients, iterated together (one operator application per
+    iteration for all of them). Returns (x, iterations, largest relative residual)."""
     inv_diag = 1.0 / _diagonal(D, sigma_a, spacing, cloud)
+    ks = _face_coeffs(D, cloud, spacing)
+
+    def dot(u, v):
+        return (u * v).sum((-3, -2, -1), keepdim=True)
+
     x = torch.zeros_like(b)
     r = b.clone()
     z = inv_diag * r
     p = z.clone()
-    rz = (r * z).sum()
-    b_norm = b.norm().clamp_min(1e-30)
+    rz = dot(r, z)
+    b_norm = dot(b, b).sqrt().clamp_min(1e-30)
     it = 0
+    residual = float("inf")
     for it in range(1, max_iter + 1):
-        Ap = apply_operator(D, sigma_a, p, spacing, cloud)
-        alpha = rz / (p * Ap).sum().clamp_min(1e-30)
+        Ap = _apply(ks, sigma_a, p, spacing, cloud)
+        alpha = rz / dot(p, Ap).clamp_min(1e-30)
         x = x + alpha * p
         r = r - alpha * Ap
-        if float(r.norm() / b_norm) < tol:
+        residual = float((dot(r, r).sqrt() / b_norm).max())
+        if residual < tol:
             break
         z = inv_diag * r
-        rz_new = (r * z).sum()
+        rz_new = dot(r, z)
         p = z + (rz_new / rz.clamp_min(1e-30)) * p
         rz = rz_new
-    return x, it, float(r.norm() / b_norm)
+    return x, it, residual
 
 
 class _Solve(torch.autograd.Function):
@@ -136,12 +153,13 @@ _Solve.last_info = {}
 
 def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
     """x = A^-1 b, differentiable in D, sigma_a and b through the adjoint (``cloud``: 1 on cloud
-    cells, 0 on clear air, not differentiated)."""
+    cells, 0 on clear air, not differentiated); b may carry leading dims (several right-hand sides
+    solved together)."""
     return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol)
 
 
 def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
-    """Diffuse flux F = -D grad phi at cell centres, (3, nx, ny, nz): per axis the mean of the two face
+    """Diffuse flux F = -D grad phi at cell centres, (..., 3, nx, ny, nz) for phi (..., nx, ny, nz): per axis the mean of the two face
     fluxes of the discrete operator (harmonic-mean D between cloud cells, the Marshak flux phi_c / 2
     (exactly 2 D phi_c / (4 D + h)) on faces to clear air), so that F is the flux the solve itself
     balances. (A central difference across a cloud/clear-air face would take phi = 0 outside and
@@ -153,10 +171,10 @@ def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor
         h = spacing[axis]
         k = _face_coeff(D, cloud, axis, h)
         pp = _pad_axis(phi_c, axis)
-        n = phi.shape[axis] + 1
-        flux = -k * (pp.narrow(axis, 1, n) - pp.narrow(axis, 0, n)) / h
-        out.append(0.5 * (flux.narrow(axis, 0, phi.shape[axis]) + flux.narrow(axis, 1, phi.shape[axis])) * cloud)
-    return torch.stack(out, 0)
+        n, ax = D.shape[axis], axis - 3
+        flux = -k * (pp.narrow(ax, 1, n + 1) - pp.narrow(ax, 0, n + 1)) / h
+        out.append(0.5 * (flux.narrow(ax, 0, n) + flux.narrow(ax, 1, n)) * cloud)
+    return torch.stack(out, -4)
 
 
 def diffusion_source(
@@ -171,7 +189,8 @@ def diffusion_source(
     source_is_reduced: bool = False,
     direct: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict]:
-    """The orders >= 2 as a directional source (4, nx, ny, nz), per unit sun irradiance: channel 0 is
+    """The orders >= 2 as a directional source (..., 4, nx, ny, nz), per unit sun irradiance (leading
+    dims of ``sun_transmittance`` / ``direct``: several sources solved together): channel 0 is
     the isotropic part, channels 1-3 the vector albedo 3 g_m F / (4 pi), so that the radiance source
     towards the eye along a ray of direction r (from the eye) is
 
@@ -214,7 +233,7 @@ def diffusion_source(
     if direct is None and not source_is_reduced:
         direct = sun_transmittance
     iso = phi if direct is None else phi + (1 - gm) * (reduced_beam - direct).clamp_min(0.0) * cloud
-    src = torch.cat([(scale * iso)[None], scale * 3 * gm * flux], 0)
+    src = torch.cat([(scale * iso).unsqueeze(-4), scale * 3 * gm * flux], -4)
     return src, dict(_Solve.last_info)
 
 

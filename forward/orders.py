@@ -146,12 +146,13 @@ def sources_at_samples(values: dict[str, torch.Tensor], ray_direction: torch.Ten
 
 def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, settings) -> tuple[torch.Tensor, dict]:
     """Orders >= 2 of sky light (the paper ignores them): the diffusion solve of
-    ``forward.diffusion`` with the sky's first scattering as its source, one solve per colour.
+    ``forward.diffusion`` with the sky's first scattering as its source, the three colours solved
+    together.
 
     Source per voxel: albedo (1 - g_m) sigma sum_l t_l^(1 - albedo g_m) E_l, with E_l the RGB
     irradiance of sky element l and t_l the cloud's transmittance towards it (similarity scaling as
-    for the sun). Returns (3, nx, ny, nz) radiance and info."""
-    from forward.diffusion import diffusion_source, evaluate_directional
+    for the sun). Returns (3, 4, nx, ny, nz): per colour the directional source of
+    ``forward.diffusion.diffusion_source`` (radiance), and info."""
     from forward.sky_light import as_radiance_function, element_intensities, element_transmittances, sky_elements
 
     import math
@@ -166,12 +167,12 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
                                                    phase_model="isotropic", rayleigh_fraction=0.0)  # (K, 3)
     t = element_transmittances(sigma_c, cspec, elements)  # (K, ...)
     gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=dtype), medium.rayleigh_fraction)
-    out = []
-    info = {}
-    for c in range(3):
-        # the diffusion code takes a sun transmittance T and builds its source from T^(1 - albedo g_m);
-        # hand it the element-weighted equivalent so that the source is sum_l E_l t_l^(1 - albedo g_m)
-        weighted = (irradiance[:, c].reshape(-1, 1, 1, 1) * t.clamp_min(1e-30) ** (1 - torch.as_tensor(medium.albedo, dtype=dtype) * gm)).sum(0)
-        j, info = diffusion_source(sigma_c, weighted, cspec.spacing, medium.albedo, gm, source_is_reduced=True)
-        out.append(upsample(j, cspec, spec))
-    return torch.stack(out, 0), info
+    # the diffusion code takes a sun transmittance T and builds its source from T^(1 - albedo g_m);
+    # hand it the element-weighted equivalent so that the source is sum_l E_l t_l^(1 - albedo g_m),
+    # one right-hand side per colour, solved together (the operator does not depend on the colour)
+    a_gm = 1 - torch.as_tensor(medium.albedo, dtype=dtype) * gm
+    reduced = torch.einsum("kc,k...->c...", irradiance, t.clamp_min(1e-30) ** a_gm)  # (3, nx, ny, nz)
+    direct = torch.einsum("kc,k...->c...", irradiance, t)
+    j, info = diffusion_source(sigma_c, reduced, cspec.spacing, medium.albedo, gm, source_is_reduced=True,
+                               direct=direct)
+    return torch.stack([upsample(j[c], cspec, spec) for c in range(3)], 0), info
