@@ -12,7 +12,7 @@ Sweeps: one at a time around the base (tau 10, HG g 0.85, albedo 0.99): tau in (
 diffusion, reference_pattern+diffusion, auto. The error is (renderer - MC) / MC of the total sun
 radiance of the centre pixel; also the MC's per-order fractions (paper's claim check).
 
-Usage: OMP_NUM_THREADS=2 python experiments/ms_failure_maps.py [run|rerender|plot]
+Usage: OMP_NUM_THREADS=1 python experiments/ms_failure_maps.py [run|rerender|plot|tables]
 (rerender: recompute the renderer's columns against the stored MC after a renderer change)
 """
 
@@ -178,6 +178,36 @@ def rerender():
     write([{k: _num(v) for k, v in r.items()} for r in rows])
 
 
+def tables():
+    """Print the Markdown tables of docs/multiple-scattering.md from the CSV."""
+    rows = list(csv.DictReader(open(CSV)))
+    views = [v[0] for v in VIEWS]
+    taus = sorted({float(r["tau"]) for r in rows if r["sweep"] == "tau"})
+    for m in METHODS:
+        print(f"\n{m}: signed error (%) of the total\n\n| tau | " + " | ".join(views) + " |\n|---|" + "---|" * len(views))
+        for tau in taus:
+            d = {r["view"]: r for r in rows if r["sweep"] == "tau" and float(r["tau"]) == tau}
+            cells = []
+            for v in views:
+                c = f"{100 * float(d[v][f'err_{m}']):+.0f}"
+                if m == "auto":
+                    c += " " + ("D" if d[v]["auto_chose"] == "reference_pattern+diffusion" else "P")
+                cells.append(c)
+            print(f"| {tau:g} | " + " | ".join(cells) + " |")
+    print("\nper order (pattern o2, o3 errors %, MC fractions f2, f3 %):\n")
+    print("| tau | view | angle | f2 | f3 | err o1 | err o2 | err o3 |\n|---|---|---|---|---|---|---|---|")
+    for tau in taus:
+        for v in views:
+            r = [x for x in rows if x["sweep"] == "tau" and float(x["tau"]) == tau and x["view"] == v][0]
+
+            def pc(k):
+                e = 100 * float(r[k])
+                return f"{e:+.0f}" if abs(e) < 1e4 else f"{e / 100:+.1e}x"
+
+            print(f"| {tau:g} | {v} | {float(r['scattering_angle_deg']):.0f} | {100 * float(r['f2']):.1f} | "
+                  f"{100 * float(r['f3']):.1f} | {pc('err_o1')} | {pc('err_o2')} | {pc('err_o3')} |")
+
+
 def write(rows):
     os.makedirs(os.path.dirname(CSV), exist_ok=True)
     with open(CSV, "w", newline="") as f:
@@ -246,4 +276,4 @@ def plot():
 
 
 if __name__ == "__main__":
-    {"run": run, "plot": plot, "rerender": rerender}[sys.argv[1] if len(sys.argv) > 1 else "run"]()
+    {"run": run, "plot": plot, "rerender": rerender, "tables": tables}[sys.argv[1] if len(sys.argv) > 1 else "run"]()

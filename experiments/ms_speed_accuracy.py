@@ -214,7 +214,8 @@ def write_csv(rows, images, B, alpha, path=None):
         for r in rows:
             r = dict(r, block=BLOCK, image=f"{alpha.shape[1]}x{alpha.shape[0]}")
             w.writerow({k2: (f"{v:.5g}" if isinstance(v, float) else v) for k2, v in r.items()})
-        torch.save(dict(images=images, mc=B.mean(0), alpha=alpha), path + ".images.pt")
+    if ARGS.images:  # the rendered images and the MC mean, for inspection (not kept in docs/)
+        torch.save(dict(images=images, mc=B.mean(0), alpha=alpha), ARGS.images)
 
 
 def stage_timing(a):
@@ -225,6 +226,8 @@ def stage_timing(a):
 
     S = scene(96, 128)
     hull = S.ray_hull()
+    # warm-up (imports, allocator, the sky tables): not part of a render's cost in a fit or a dataset
+    render(S.density, S.medium, S.sun, S.sky, S.camera, RenderSettings(multiple_scattering="auto", sky_elements=26), hull)
     for method in ("diffusion", "auto"):
         for sky_k in (26,):
             st = RenderSettings(multiple_scattering=method, sky_elements=sky_k)
@@ -347,6 +350,7 @@ if __name__ == "__main__":
     p.add_argument("--families", default="", help="comma-separated family prefixes to run (default all)")
     p.add_argument("--csv", default=CSV)
     p.add_argument("--skip", default="", help="comma-separated config labels to leave out")
+    p.add_argument("--images", default="", help="also save the rendered images and the MC mean to this .pt file")
     p.add_argument("--block", type=int, default=4, help="block size (pixels) of the main metric (rel_rmse)")
     a = p.parse_args()
     ARGS = a

@@ -3,7 +3,9 @@
 The built-in cumulus lit by a uniform sky only (no sun), rendered by the Monte Carlo reference with
 per-order tallies: the share of the cloud's sky-lit radiance that scattered more than once is what
 the renderer's first-order-only sky light misses. Also compares the renderer's first-order sky light
-(26 elements) with the MC's order 1. Writes docs/data/sky_light_orders.csv.
+(26 elements) with the MC's order 1, and the renderer's first + higher orders of sky light (the
+diffusion with the sky as source) with the MC's all orders. Writes docs/data/sky_light_orders.csv.
+Usage: python experiments/sky_light_orders.py (1 thread; 256 spp at 32^2)
 """
 
 from __future__ import annotations
@@ -42,6 +44,17 @@ def main(spp: int = 96, size: int = 32):
             dict(quantity="renderer first-order sky light (26 elements)", value=first),
             dict(quantity="renderer / MC order 1", value=first / orders[1]),
             dict(quantity="MC seconds", value=t_mc), dict(quantity="MC samples per pixel", value=spp)]
+    # the renderer with sky light in the higher orders (diffusion) vs the MC's all-order sky light
+    for method in ("diffusion", "reference_pattern+diffusion"):
+        t = time.perf_counter()
+        out = render(st.density, st.medium, dark_sun, sky, st.camera,
+                     RenderSettings(sky_elements=26, multiple_scattering=method), st.ray_hull())
+        dt = time.perf_counter() - t
+        one = float(out.components["sky_light"][..., 0][cloud].mean())
+        multi = float(out.components["sky_multiple"][..., 0][cloud].mean())
+        rows += [dict(quantity=f"renderer {method}: first + higher orders of sky light", value=one + multi),
+                 dict(quantity=f"renderer {method}: / MC all orders", value=(one + multi) / scattered),
+                 dict(quantity=f"renderer {method}: seconds", value=dt)]
     for r in rows:
         print(f"{r['quantity']}: {r['value']:.4g}")
     print("per-order stderr of the means:", [f"{e:.2g}" for e in errs])
@@ -51,30 +64,6 @@ def main(spp: int = 96, size: int = 32):
         w.writerows(rows)
 
 
-
-
-def compare_with_diffusion(spp: int = 96, size: int = 32):
-    """The renderer with sky light in the higher orders (diffusion) vs the MC's all-order sky light."""
-    d = preset("cumulus")
-    d["camera"]["width"] = d["camera"]["height"] = size
-    st = build_scene(parse_scene(d))
-    sky = ConstantSky(torch.ones(3))
-    dark_sun = Sun(st.sun.direction, torch.zeros(3))
-    mc = render_reference(st.density, st.medium, dark_sun, sky, st.camera,
-                          MonteCarloSettings(samples_per_pixel=spp, max_order=3, dtype=torch.float32))
-    cloud = mc.transmittance < 0.5
-    scattered_mc = float(sum(x[..., 0][cloud].mean() for x in mc.per_order[1:]))
-    for method in ("diffusion", "reference_pattern+diffusion"):
-        t = time.perf_counter()
-        ours = render(st.density, st.medium, dark_sun, sky, st.camera,
-                      RenderSettings(sky_elements=26, multiple_scattering=method), st.ray_hull())
-        dt = time.perf_counter() - t
-        first = float(ours.components["sky_light"][..., 0][cloud].mean())
-        multi = float(ours.components["sky_multiple"][..., 0][cloud].mean())
-        print(f"{method}: first {first:.4f} + higher {multi:.4f} = {first + multi:.4f} vs MC all orders "
-              f"{scattered_mc:.4f} (ratio {(first + multi) / scattered_mc:.3f}); {dt:.1f} s")
-
-
 if __name__ == "__main__":
-    main()
-    compare_with_diffusion()
+    torch.set_num_threads(1)
+    main(spp=256)
