@@ -138,14 +138,33 @@ class _Solve(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_x):
         D, sigma_a, x, cloud = ctx.saved_tensors
-        with torch.no_grad():
-            lam, _, _ = conjugate_gradient(D, sigma_a, grad_x * cloud, ctx.spacing, cloud, ctx.max_iter, ctx.tol)
-        with torch.enable_grad():
-            D_ = D.detach().requires_grad_(True)
-            s_ = sigma_a.detach().requires_grad_(True)
-            form = (lam * apply_operator(D_, s_, x.detach(), ctx.spacing, cloud)).sum()
-            gD, gs = torch.autograd.grad(form, (D_, s_))
-        return -gD, -gs, lam, None, None, None, None
+        spacing = ctx.spacing
+        create_graph = torch.is_grad_enabled()  # a double backward (e.g. JVPs by the double-vjp trick)
+        # adjoint: lam = A^-T grad_x = A^-1 grad_x (A is symmetric; clear-air rows are the identity), the
+        # same solve applied through the differentiable op so that this backward is itself differentiable
+        lam = _Solve.apply(D, sigma_a, grad_x, spacing, cloud, ctx.max_iter, ctx.tol)
+        lc, xc = lam * cloud, x * cloud
+        # dL/dtheta = -lam^T (dA/dtheta) x. sigma_a enters A as cloud sigma_a phi:
+        g_sigma = -(cloud * lc * xc) if ctx.needs_input_grad[1] else None
+        g_D = None
+        if ctx.needs_input_grad[0]:
+            # D enters through the face coefficients k (divided by h^2): lam^T A x contains
+            # sum_faces k_f (dx)_f (dlam)_f, so dL/dD is the VJP of k(D) with cotangent -(dx dlam)
+            with torch.enable_grad():
+                D_in = D if D.requires_grad else D.detach().requires_grad_(True)
+                ks = _face_coeffs(D_in, cloud, spacing)
+                cot = []
+                for axis in range(3):
+                    n, ax = cloud.shape[axis], axis - 3
+                    pl, px = _pad_axis(lc, axis), _pad_axis(xc, axis)
+                    dl = pl.narrow(ax, 0, n + 1) - pl.narrow(ax, 1, n + 1)
+                    dx = px.narrow(ax, 0, n + 1) - px.narrow(ax, 1, n + 1)
+                    prod = dl * dx
+                    cot.append(-prod.sum(tuple(range(prod.dim() - 3))) if prod.dim() > 3 else -prod)
+                (g_D,) = torch.autograd.grad(ks, D_in, grad_outputs=cot, create_graph=create_graph)
+        if g_sigma is not None and g_sigma.dim() > 3:  # several right-hand sides share D and sigma_a
+            g_sigma = g_sigma.sum(tuple(range(g_sigma.dim() - 3)))
+        return g_D, g_sigma, lam, None, None, None, None
 
 
 _Solve.last_info = {}

@@ -167,3 +167,24 @@ def test_diffusion_uses_each_rays_own_direction():
     j_e = evaluate_directional(s, dirs[0, 0].to(torch.float64))
     lit = j_c > 0.05 * j_c.max()
     assert float(((j_e - j_c).abs() / j_c)[lit].max()) > 0.1
+
+
+def test_solve_gradients_and_second_derivatives():
+    """float64 gradcheck of x = A(D, sigma_a)^-1 b in D, sigma_a and b, and gradgradcheck: the
+    backward is itself differentiable (the fit's optimistix bridge takes JVPs by differentiating the
+    backward), including several right-hand sides solved together."""
+    n = 4
+    gen = torch.Generator().manual_seed(3)
+    cloud = torch.ones(n, n, n, dtype=torch.float64)
+    cloud[0, 0, 0] = 0.0
+    D = (0.05 + 0.1 * torch.rand(n, n, n, generator=gen, dtype=torch.float64)).requires_grad_(True)
+    sa = (0.5 + torch.rand(n, n, n, generator=gen, dtype=torch.float64)).requires_grad_(True)
+    b = (torch.rand(2, n, n, n, generator=gen, dtype=torch.float64) * cloud).requires_grad_(True)
+    h = (0.1, 0.1, 0.1)
+    w = torch.rand(2, n, n, n, generator=gen, dtype=torch.float64)
+
+    def f(D, sa, b):
+        return (w * solve_diffusion(D, sa, b, h, cloud, max_iter=500, tol=1e-13)).sum()
+
+    assert torch.autograd.gradcheck(f, (D, sa, b), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradgradcheck(f, (D, sa, b), eps=1e-6, atol=1e-6)

@@ -149,3 +149,32 @@ def test_optimistix_solvers_through_bridge():
     sol = optx.minimise(lambda y, a: 0.5 * jnp.sum(f(y) ** 2), optx.BFGS(1e-10, 1e-12), jnp.zeros(3), max_steps=200,
                         throw=False)
     np.testing.assert_allclose(np.asarray(sol.value), truth.numpy(), atol=1e-6)
+
+
+def test_bridge_forward_mode_through_the_diffusion_solve():
+    """With multiple scattering by the diffusion solve the objective's double backward goes through
+    the CG adjoint: it is exact (adjoint identity and JVP vs torch's reverse-mode Jacobian), so the
+    least-squares solvers need no fallback."""
+    torch.set_num_threads(1)
+    target = render_scene_target(random_cloud_scene(5, n_balls=3, size=16, resolution=14, multiple_scattering="diffusion"),
+                                 name="bridge-ms")
+    opts = FitOptions(dtype="float64", levels=0, iters=[1], max_balls=3)
+    model, base, _ = build_model(target, opts)
+    assert model.settings.multiple_scattering == "diffusion"
+    state, _, _ = initial_state(target, model, base, opts)
+    assert state.num_balls > 0
+    params = FitParameters.for_state(("centres", "radii", "g", "albedo"), state)
+    data = build_levels(target.image, target.weight, target.cloud, 0, torch.float64)[0]
+    obj = Objective(model, params, state, data, {"l2": 1.0}, model.resolution, reg_weight=1e-4,
+                    u_prior=params.pack(state))
+    u = params.pack(state).double()
+    tf = TorchFunction(obj.residuals, u.numel(), obj.num_residuals(), dtype=torch.float64)
+    # the CG solves to a relative residual of 1e-6, so agreement is at that level, not 1e-12
+    assert tf.check_adjoint(u.numpy()) < 1e-5
+    J = torch.autograd.functional.jacobian(obj.residuals, u.clone()).numpy()
+    t = np.random.default_rng(1).standard_normal(u.numel())
+    assert _rel(tf.jacobian(u.numpy()) @ t, J @ t) < 1e-5
+    # and the diffusion really is in the Jacobian (else this test could not fail)
+    model.settings = type(model.settings)(**{**model.settings.__dict__, "multiple_scattering": "none"})
+    J0 = torch.autograd.functional.jacobian(obj.residuals, u.clone()).numpy()
+    assert np.abs(J - J0).max() > 0.1 * np.abs(J).max()
