@@ -197,3 +197,29 @@ def test_photo_target_mask_and_override(tmp_path):
     t2 = load_target(PHOTOS / "ccsn_Cu-N091.jpg", mask=tmp_path / "mask.png")
     assert t2.info["mask"]["method"].startswith("mask file")
     assert (t2.weight == 0).any() and t2.cloud.any()
+
+
+def test_fitting_docs_list_every_option():
+    """docs/fitting.md's option table is options_markdown() (regenerate it when an option changes)."""
+    from pathlib import Path
+
+    from cloudfit.fit.options import options_markdown
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "fitting.md").read_text()
+    assert options_markdown() in doc, "regenerate the option table of docs/fitting.md from options_markdown()"
+
+
+def test_photo_render_settings_follow_the_options():
+    from cloudfit.fit import FitOptions, build_model
+    from cloudfit.fit.targets import Target
+
+    img = np.full((16, 16, 3), 0.1, np.float32)
+    img[5:11, 5:11] = 0.8
+    cloud = np.zeros((16, 16), bool)
+    cloud[5:11, 5:11] = True
+    t = Target(image=img, cloud=cloud, weight=np.ones((16, 16), np.float32), kind="photo", path="synthetic.png",
+               background=img * ~cloud[..., None], exposure_known=False)
+    model, _, _ = build_model(t, FitOptions(photo_multiple_scattering="diffusion", photo_sky_elements=6))
+    assert model.settings.multiple_scattering == "diffusion" and model.settings.sky_elements == 6
+    with pytest.raises(Exception, match="photo_multiple_scattering"):
+        FitOptions(photo_multiple_scattering="all")

@@ -87,7 +87,8 @@ def build_model(target: Target, options: FitOptions):
         el, az = angles_from_direction(sun_dir)
     else:
         camera = photo_camera(target, options)
-        settings = RenderSettings()
+        settings = RenderSettings(multiple_scattering=options.photo_multiple_scattering,
+                                  sky_elements=options.photo_sky_elements)
         sky_med = np.median(target.background.reshape(-1, 3), 0) if target.background is not None else [0.05, 0.08, 0.15]
         sky = ConstantSky(torch.tensor(np.asarray(sky_med, dtype=np.float64)))
         sun_irr = torch.ones(3, dtype=torch.float64)

@@ -65,6 +65,8 @@ class FitOptions:
     photo_pitch_deg: float = field(default=20.0, metadata=_meta("photos: camera pitch above the horizon", min=-89.0, max=89.0))
     photo_distance_km: float = field(default=5.0, metadata=_meta("photos: distance to the cloud", min=0.0, min_exclusive=True))
     photo_extinction: float = field(default=30.0, metadata=_meta("photos: extinction per unit density (km^-1)", min=0.0, min_exclusive=True))
+    photo_multiple_scattering: str = field(default="none", metadata=_meta("photos: render.multiple_scattering of the fit's renders (none = single scattering, fastest; diffusion = all orders >= 2, ~3x the cost per iteration)", choices=("none", "reference_pattern", "reference_pattern+diffusion", "diffusion", "auto")))
+    photo_sky_elements: int = field(default=0, metadata=_meta("photos: sky elements lighting the cloud with the photo's median sky colour (0 = no sky light on the cloud)", min=0, max=26))
     max_size: int = field(default=128, metadata=_meta("photos are downsampled to at most this many pixels on the longer edge", min=8, max=4096))
     seed: int = field(default=0, metadata=_meta("random seed"))
 
