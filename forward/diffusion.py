@@ -207,6 +207,7 @@ def diffusion_source(
     min_extinction: float | None = None,
     source_is_reduced: bool = False,
     direct: torch.Tensor | None = None,
+    reference_spacing=None,
 ) -> tuple[torch.Tensor, dict]:
     """The orders >= 2 as a directional source (..., 4, nx, ny, nz), per unit sun irradiance (leading
     dims of ``sun_transmittance`` / ``direct``: several sources solved together): channel 0 is
@@ -221,6 +222,13 @@ def diffusion_source(
     first order, computed per ray elsewhere). ``direct`` is T (defaults to ``sun_transmittance``
     unless ``source_is_reduced``, where it must be given to include the term).
 
+    ``reference_spacing`` (km, default ``spacing``): the voxel size that defines clear air (optical
+    depth per voxel < 1e-3) and the floor of the transport coefficient (sigma_tr >= 0.03 / h, which
+    caps D in thin cloud). The renderer passes the density grid's spacing, so that solving on a
+    coarser grid (``ms_downsample``) changes the discretisation only, not these thresholds: with
+    the coarse grid's own spacing the cumulus lost 12 % of its diffuse fluence through its thin edges
+    (measured: total phi 0.880 of the fine-grid solve; 1.011 with the fine floor).
+
     Keeping the vector lets every ray-march sample use its own ray direction (no central-ray
     approximation for wide fields of view) from one solve.
 
@@ -230,12 +238,13 @@ def diffusion_source(
     albedo = torch.as_tensor(albedo, dtype=dt, device=extinction.device)
     gm = torch.as_tensor(mean_cosine, dtype=dt, device=extinction.device)
     sigma = extinction.clamp_min(0.0)
+    ref = tuple(spacing) if reference_spacing is None else tuple(reference_spacing)
     if min_extinction is None:
         # cells thinner than 1e-3 optical depth are clear air (phi = 0, Marshak faces around them);
         # D is capped at one that spreads light over ~10 voxels per unit time in thin cloud
-        min_extinction = 1e-3 / min(spacing)
+        min_extinction = 1e-3 / min(ref)
     cloud = (sigma > min_extinction).to(dt).detach()
-    sigma_tr = (sigma * (1 - albedo * gm)).clamp_min(0.03 / max(spacing))
+    sigma_tr = (sigma * (1 - albedo * gm)).clamp_min(0.03 / max(ref))
     D = 1.0 / (3.0 * sigma_tr)
     sigma_a = sigma * (1 - albedo) + 1e-6
     # similarity (delta-scaling with f = g_m): the forward-peaked part of each scattering stays in

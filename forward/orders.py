@@ -125,7 +125,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         reduced = torch.exp(-(1 - albedo * gm) * tau_sun.clamp_min(0.0))
         reduced_c = downsample_seen_by_scatterers(reduced, extinction, spec, settings.ms_downsample)
         jd, dinfo = diffusion_source(sigma_c, reduced_c, cspec.spacing, medium.albedo, gm, source_is_reduced=True,
-                                     direct=trans_c)
+                                     direct=trans_c, reference_spacing=spec.spacing)
         info["diffusion"] = dinfo
         parts["sun_diffusion" if method == "diffusion" else "sun_beyond_3rd"] = jd
     return {k: upsample(v, cspec, spec) for k, v in parts.items()}, info
@@ -174,5 +174,5 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     reduced = torch.einsum("kc,k...->c...", irradiance, t.clamp_min(1e-30) ** a_gm)  # (3, nx, ny, nz)
     direct = torch.einsum("kc,k...->c...", irradiance, t)
     j, info = diffusion_source(sigma_c, reduced, cspec.spacing, medium.albedo, gm, source_is_reduced=True,
-                               direct=direct)
+                               direct=direct, reference_spacing=spec.spacing)
     return torch.stack([upsample(j[c], cspec, spec) for c in range(3)], 0), info

@@ -188,3 +188,27 @@ def test_solve_gradients_and_second_derivatives():
 
     assert torch.autograd.gradcheck(f, (D, sa, b), eps=1e-6, atol=1e-7)
     assert torch.autograd.gradgradcheck(f, (D, sa, b), eps=1e-6, atol=1e-6)
+
+
+def test_coarse_solve_keeps_the_fine_grid_thresholds():
+    """ms_downsample changes the discretisation only: the clear-air threshold and the transport
+    floor come from the density grid's spacing, so the cloud's diffuse light does not leak away
+    through its thin edges on the coarse grid. (With the coarse grid's own spacing in them the
+    cumulus's orders >= 2 were 12 % darker at ms_downsample 2 than at 1.)"""
+    n = 32
+    spec = GridSpec((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (n, n, n))
+    c = spec.voxel_centres(dtype=torch.float64)
+    r2 = ((c - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)) ** 2).sum(-1)
+    grid = DensityGrid((1 - r2 / 0.8).clamp_min(0) ** 3, spec)  # soft edges, like metaballs
+    med = Medium(30.0, 0.99, 0.85, "henyey_greenstein", 0.0)
+    sun = Sun(torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64), torch.ones(3, dtype=torch.float64))
+    sky = ConstantSky(torch.zeros(3, dtype=torch.float64))
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    cam = PinholeCamera(torch.tensor([0.0, -4.0, 1.0], dtype=torch.float64), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                        up, 30.0, 12, 12)
+    vals = []
+    for ds in (1, 2):
+        out = render(grid, med, sun, sky, cam, RenderSettings(multiple_scattering="diffusion", ms_downsample=ds))
+        m = out.alpha > 0.5
+        vals.append(float(out.components["sun_diffusion"].mean(-1)[m].mean()))
+    assert vals[1] == pytest.approx(vals[0], rel=0.05), vals
