@@ -47,6 +47,10 @@ def cmd_render(args) -> int:
     from tqdm import tqdm
 
     timings: dict[str, float] = {}
+    if args.threads is not None:
+        if args.threads < 1:
+            raise CloudfitInputError("--threads must be >= 1", expected="a positive integer", got=args.threads)
+        torch.set_num_threads(args.threads)
     out = check_writable(args.output, "EXR output")
     if out.suffix.lower() != ".exr":
         raise CloudfitInputError("output must be an .exr file", file=str(out), expected="*.exr", got=out.suffix)
@@ -164,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", default="render.exr", help="output .exr path (default: render.exr)")
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a scene key, value in TOML syntax (repeatable), e.g. --set render.multiple_scattering='\"auto\"'")
+    r.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; the dataset workers use 1)")
     r.set_defaults(func=cmd_render)
 
     s = sub.add_parser("sky", help="export the atmosphere's sky as an equirectangular EXR",

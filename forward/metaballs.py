@@ -152,18 +152,31 @@ def ray_metaball_hull(origins: torch.Tensor, directions: torch.Tensor, centres: 
     """Per ray, the smallest interval [t_near, t_far] (km, t >= 0) holding every ball it crosses, used to
     skip empty space. Rays that miss every ball get t_near = t_far = 0. No gradient (the field vanishes
     at the interval ends, so the bounds carry none)."""
-    t_near, t_far = [], []
+    R = origins.shape[0]
+    out_near = torch.zeros(R, dtype=origins.dtype, device=origins.device)
+    out_far = torch.zeros(R, dtype=origins.dtype, device=origins.device)
     with torch.no_grad():
-        for s in range(0, origins.shape[0], chunk):
-            t_in, t_out, hit = ray_ball_intervals(origins[s : s + chunk], directions[s : s + chunk], centres, radii)
+        if centres.shape[0] == 0 or R == 0:
+            return out_near, out_far
+        # pre-test against the box around all balls: only rays that enter it are tested ball by ball
+        lo = (centres - radii[:, None]).min(0).values
+        hi = (centres + radii[:, None]).max(0).values
+        safe = torch.where(directions.abs() > 1e-12, directions, torch.full_like(directions, 1e-12))
+        t0, t1 = (lo - origins) / safe, (hi - origins) / safe
+        enter = torch.minimum(t0, t1).max(1).values
+        leave = torch.maximum(t0, t1).min(1).values
+        rays = torch.nonzero((leave >= enter) & (leave > 0)).squeeze(1)
+        for s in range(0, rays.shape[0], chunk):
+            idx = rays[s : s + chunk]
+            t_in, t_out, hit = ray_ball_intervals(origins[idx], directions[idx], centres, radii)
             hit = hit & (t_out > 0)
             big = torch.finfo(t_in.dtype).max
             near = torch.where(hit, t_in.clamp_min(0), torch.full_like(t_in, big)).min(1).values
             far = torch.where(hit, t_out, torch.zeros_like(t_out)).max(1).values
             any_hit = hit.any(1)
-            t_near.append(torch.where(any_hit, near, torch.zeros_like(near)))
-            t_far.append(torch.where(any_hit, far, torch.zeros_like(far)))
-    return torch.cat(t_near), torch.cat(t_far)
+            out_near[idx] = torch.where(any_hit, near, torch.zeros_like(near))
+            out_far[idx] = torch.where(any_hit, far, torch.zeros_like(far))
+    return out_near, out_far
 
 
 def _kernel_antiderivative(u: torch.Tensor, m: torch.Tensor) -> torch.Tensor:

@@ -72,3 +72,26 @@ def test_ray_hull_contains_all_density():
     clipped = metaball_optical_depth(o, u, c, r, d, t_min=t0, t_max=t1)
     assert torch.allclose(full, clipped, atol=1e-12)
     assert (full > 0).any() and (full == 0).any()
+
+
+def test_hull_box_pretest_matches_testing_every_ball():
+    """ray_metaball_hull tests only the rays that enter the balls' bounding box; the intervals equal
+    those of testing every ray against every ball (random rays, some axis-aligned, several chunks)."""
+    from forward.metaballs import ray_ball_intervals
+
+    g = torch.Generator().manual_seed(0)
+    c = torch.randn(12, 3, generator=g, dtype=torch.float64)
+    r = 0.2 + torch.rand(12, generator=g, dtype=torch.float64) * 0.5
+    o = torch.randn(5000, 3, generator=g, dtype=torch.float64) * 4
+    d = torch.randn(5000, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    d[:10] = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    near, far = ray_metaball_hull(o, d, c, r, chunk=700)
+    t_in, t_out, hit = ray_ball_intervals(o, d, c, r)
+    hit = hit & (t_out > 0)
+    big = torch.finfo(t_in.dtype).max
+    any_hit = hit.any(1)
+    ref_near = torch.where(any_hit, torch.where(hit, t_in.clamp_min(0), torch.full_like(t_in, big)).min(1).values, 0.0)
+    ref_far = torch.where(any_hit, torch.where(hit, t_out, torch.zeros_like(t_out)).max(1).values, 0.0)
+    assert int(any_hit.sum()) > 100
+    assert torch.equal(near, ref_near) and torch.equal(far, ref_far)
