@@ -53,12 +53,13 @@ class ReferencePattern:
     stats: dict
 
 
-def _subvoxel_points(offsets: torch.Tensor, h: torch.Tensor, near: int, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+def _subvoxel_points(offsets: torch.Tensor, h: torch.Tensor, near: int, dtype,
+                     m_face: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
     """Sub-voxel sample positions (relative to P's centre, km) and volumes for every offset: m^3
-    sub-voxels with m = 4 for |o|_inf <= 1, 2 for |o|_inf <= near, 1 beyond. Returns padded (N, 64, 3)
-    positions and (N, 64) volumes (0 for padding)."""
+    sub-voxels with m = ``m_face`` (4) for |o|_inf <= 1, 2 for |o|_inf <= near, 1 beyond. Returns
+    padded (N, 64, 3) positions and (N, 64) volumes (0 for padding)."""
     inf = offsets.abs().max(1).values
-    m = torch.where(inf <= 1, 4, torch.where(inf <= near, 2, 1))
+    m = torch.where(inf <= 1, m_face, torch.where(inf <= near, 2, 1))
     out_p = torch.zeros(offsets.shape[0], 64, 3, dtype=dtype)
     out_v = torch.zeros(offsets.shape[0], 64, dtype=dtype)
     vol = float(h.prod())
@@ -111,10 +112,43 @@ def _path_weights(offsets, h, g, rayleigh_fraction, phase_model, s, r, dtype):
     both = (self_w[:, None] * self_w[None, :] * p((self_u * s).sum(-1))[None, :]
             * p(self_u @ self_u.t()) * p((self_u * r).sum(-1))[:, None]).sum()
 
+    # the middle vertex of near hops: its phase p(u1 . u2) changes across a near voxel as much as the
+    # end phases do, so where a hop is near (|o|_inf <= 2) it is integrated over that hop's
+    # sub-voxels together with the hop's end phase (T1: o1 near, T2: o2 near), and over both hops'
+    # sub-voxels where both are near (T3); far hops keep the voxel-centre direction
+    inf = offsets.abs().max(1).values
+    near = torch.nonzero((inf <= 2) & (torch.arange(offsets.shape[0]) != i0)).squeeze(1)
+    near_index = torch.full((offsets.shape[0],), -1, dtype=torch.long)
+    near_index[near] = torch.arange(near.numel())
+    # (2^3 sub-voxels per near offset here: the tables couple all N directions with them; 4^3 for the
+    # face neighbours costs ~6x more, for the cumulus's 3rd order 0.0544 instead of 0.0519 of the
+    # MC total, MC 0.056: measured, docs/multiple-scattering.md)
+    pts_m, vol_m = _subvoxel_points(offsets[near], h, 2, dtype, m_face=2)
+    valid = vol_m > 0  # (A, S): the sub-voxels each near offset really has
+    seg = torch.arange(near.numel())[:, None].expand_as(valid)[valid]  # (K,) owning offset of each point
+    d_m = pts_m.norm(dim=-1).clamp_min(1e-9)
+    u_all = pts_m / d_m[..., None]
+    w_m = vol_m / d_m**2
+    u_sub = u_all[valid]  # (K, 3)
+    e1 = (w_m * p((u_all * r).sum(-1)))[valid]  # hop o1 ending at P
+    e2 = (w_m * p((u_all * s).sum(-1)))[valid]  # hop o2 starting at the sun-lit voxel
+    A, K = near.numel(), seg.numel()
+    mid_c = p(u_sub @ u_centre.t())  # (K, N): middle phase, near sub-voxel vs far centre direction
+    T1 = torch.zeros(A, mid_c.shape[1], dtype=dtype).index_add(0, seg, e1[:, None] * mid_c)  # (A, N)
+    T2 = torch.zeros(A, mid_c.shape[1], dtype=dtype).index_add(0, seg, e2[:, None] * mid_c).t()  # (N, A)
+    both_near = e1[:, None] * p(u_sub @ u_sub.t()) * e2[None, :]  # (K, K)
+    T3 = torch.zeros(A, A, dtype=dtype).index_add(
+        1, seg, torch.zeros(A, K, dtype=dtype).index_add(0, seg, both_near))  # (A, A)
+
     def pair_weight(j1: torch.Tensor, j2: torch.Tensor) -> torch.Tensor:
         shape = torch.broadcast_shapes(j1.shape, j2.shape)
         j1e, j2e = j1.expand(shape), j2.expand(shape)
+        n1, n2 = near_index[j1e], near_index[j2e]
+        k1, k2 = n1.clamp_min(0), n2.clamp_min(0)
         w = a1[j1e] * a2[j2e] * p((u_centre[j1e] * u_centre[j2e]).sum(-1))
+        w = torch.where((n1 >= 0) & (n2 < 0), T1[k1, j2e] * a2[j2e], w)
+        w = torch.where((n1 < 0) & (n2 >= 0), a1[j1e] * T2[j1e, k2], w)
+        w = torch.where((n1 >= 0) & (n2 >= 0), T3[k1, k2], w)
         w = torch.where(j1e == i0, self_eye[j2e], w)
         w = torch.where(j2e == i0, a1[j1e] * self_first[j1e], w)
         return torch.where((j1e == i0) & (j2e == i0), both.expand(shape), w)
