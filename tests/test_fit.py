@@ -223,3 +223,16 @@ def test_photo_render_settings_follow_the_options():
     assert model.settings.multiple_scattering == "diffusion" and model.settings.sky_elements == 6
     with pytest.raises(Exception, match="photo_multiple_scattering"):
         FitOptions(photo_multiple_scattering="all")
+
+
+def test_poor_fit_gives_clear_status():
+    """A fit whose cloud pixels stay unexplained (here: a threshold no fit can meet) ends with status
+    poor_fit, a message saying what was measured and what to do, and a non-zero exit code; the
+    default threshold leaves a good fit alone."""
+    target = tiny_target(2, n=2, size=24, res=16)
+    bad = fit(target, quick(poor_fit_rmse=1e-6), progress=False)
+    assert bad.status == FitStatus.poor_fit and bad.status.exit_code != 0
+    assert "cloud relative RMSE" in bad.message and "--mask" in bad.message
+    assert bad.state is not None and bad.metrics["cloud_rel_rmse"] > 1e-6
+    good = fit(target, quick(), progress=False)
+    assert good.status != FitStatus.poor_fit and good.metrics["cloud_rel_rmse"] < 0.5

@@ -545,6 +545,12 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         ssim=ssim_value(fit_img, target.image),
         cloud_ssim=ssim_value(fit_img, target.image, target.cloud),
     )
+    if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
+            and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
+        message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%} > "
+                   f"poor_fit_rmse {options.poor_fit_rmse:.0%} on {int((target.cloud & valid).sum())} cloud pixels; "
+                   f"the fit itself ended as: {message})")
+        status = FitStatus.poor_fit
     unc = {}
     if options.uncertainty and math.isfinite(final_loss):
         try:

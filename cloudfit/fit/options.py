@@ -60,6 +60,7 @@ class FitOptions:
     checkpoint_every: int = field(default=10, metadata=_meta("checkpoint every this many iterations (0 = only at stage ends)", min=0))
     time_limit_s: float | None = field(default=None, metadata=_meta("stop (status 'time limit') after this many seconds", min=0.0, min_exclusive=True))
     divergence_factor: float = field(default=1e3, metadata=_meta("'diverged' when the loss exceeds this times the stage's initial loss", min=1.0))
+    poor_fit_rmse: float = field(default=0.5, metadata=_meta("end with status 'poor_fit' when the cloud pixels' relative RMSE stays above this (0 = off)", min=0.0))
     uncertainty: bool = field(default=True, metadata=_meta("compute J^T J uncertainties at the optimum"))
     photo_fov_deg: float = field(default=45.0, metadata=_meta("photos: vertical field of view of the default camera", min=1.0, max=170.0))
     photo_pitch_deg: float = field(default=20.0, metadata=_meta("photos: camera pitch above the horizon", min=-89.0, max=89.0))

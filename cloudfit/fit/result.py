@@ -17,6 +17,8 @@ class FitStatus(enum.Enum):
     diverged = "diverged: the loss grew past divergence_factor x its stage's initial value; the best parameters so far are reported"
     nan = "failed: the loss or its gradient became NaN or infinite; the last finite parameters are reported"
     no_cloud = "no cloud: the target's cloud mask is empty, there is nothing to fit"
+    poor_fit = ("poor fit: the fitted cloud leaves most of the masked region's radiance unexplained; the mask "
+                "may hold no cloud (haze, glare, ground): check the mask image or give --mask")
     solver_error = "failed: the solver reported an error (see solver_message)"
 
     @property
