@@ -111,7 +111,7 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
 
 
 def run():
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     grid = slab_grid()
     cases = [("tau", dict(BASE, tau=float(t))) for t in (10, 2, 50, 0.5, 1, 5, 20, 100)]
     cases += [("g", dict(BASE, g=g)) for g in (0.5, 0.95, 0.7)]
@@ -183,17 +183,34 @@ def tables():
     rows = list(csv.DictReader(open(CSV)))
     views = [v[0] for v in VIEWS]
     taus = sorted({float(r["tau"]) for r in rows if r["sweep"] == "tau"})
-    for m in METHODS:
-        print(f"\n{m}: signed error (%) of the total\n\n| tau | " + " | ".join(views) + " |\n|---|" + "---|" * len(views))
-        for tau in taus:
-            d = {r["view"]: r for r in rows if r["sweep"] == "tau" and float(r["tau"]) == tau}
-            cells = []
-            for v in views:
-                c = f"{100 * float(d[v][f'err_{m}']):+.0f}"
-                if m == "auto":
-                    c += " " + ("D" if d[v]["auto_chose"] == "reference_pattern+diffusion" else "P")
-                cells.append(c)
-            print(f"| {tau:g} | " + " | ".join(cells) + " |")
+    def case_rows(sel):
+        out = []
+        for r in rows:
+            if sel(r):
+                key = f"tau {float(r['tau']):g}" if r["sweep"] == "tau" else f"{r['sweep']} {float(r[r['sweep']]):g}"
+                out.append((key, r))
+        return out
+
+    tau_rows = case_rows(lambda r: r["sweep"] == "tau")
+    tau_rows.sort(key=lambda kr: float(kr[1]["tau"]))
+    other_rows = case_rows(lambda r: r["sweep"] in ("g", "albedo"))
+    other_rows.sort(key=lambda kr: (kr[1]["sweep"], float(kr[1][kr[1]["sweep"]])))
+    for title, sel_rows in (("", tau_rows), (" (tau 10; g and albedo one at a time)", other_rows)):
+        if not sel_rows:
+            continue
+        for m in METHODS:
+            print(f"\n{m}: signed error (%) of the total{title}\n\n| case | " + " | ".join(views) + " |\n|---|"
+                  + "---|" * len(views))
+            keys = list(dict.fromkeys(k for k, _ in sel_rows))
+            for key in keys:
+                d = {r["view"]: r for k, r in sel_rows if k == key}
+                cells = []
+                for v in views:
+                    c = f"{100 * float(d[v][f'err_{m}']):+.0f}"
+                    if m == "auto":
+                        c += " " + ("D" if d[v]["auto_chose"] == "reference_pattern+diffusion" else "P")
+                    cells.append(c)
+                print(f"| {key} | " + " | ".join(cells) + " |")
     print("\nper order (pattern o2, o3 errors %, MC fractions f2, f3 %):\n")
     print("| tau | view | angle | f2 | f3 | err o1 | err o2 | err o3 |\n|---|---|---|---|---|---|---|---|")
     for tau in taus:

@@ -7,7 +7,8 @@ Methods:
   what lies beyond them, max(J_diffusion - (J2 + J3), 0) per ray-march sample.
 * ``auto``: builds the pattern, estimates the energy left beyond 3rd order from the ratio of the
   cloud's 3rd to 2nd order (a geometric tail q^4/(1-q) of the order series with q = E3/E2, relative
-  to E1 + E2 + E3 + tail) and adds the diffusion only when that share exceeds 5 %; it reports which.
+  to E1 + E2 + E3 + tail) and adds the diffusion when that share exceeds 5 % or when the cloud is
+  optically thick on its own scale (mean extinction x cube root of its volume > 5); it reports which.
 
 Everything is computed on a grid ``ms_downsample`` times coarser than the density grid (multiple
 scattering is smooth) and interpolated back trilinearly to the voxel centres.
@@ -116,7 +117,15 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         tail = e3 * q / (1 - q)
         share = tail / max(e1 + e2 + e3 + tail, 1e-30)
         info["estimated_share_beyond_3rd_order"] = share
-        use_diffusion = share > 0.05
+        # the order series seen in one view direction can look short where it is not (forward
+        # transmission through a thick cloud: E3/E2 small, the light almost all of high order), so
+        # also ask for the diffusion when the cloud is optically thick on its own scale: mean
+        # extinction x the cube root of the cloud's volume
+        n_cloud = int(cloud.sum())
+        size_km = (n_cloud * float(torch.tensor(cspec.spacing).prod())) ** (1.0 / 3.0)
+        optical_size = mean_ext * size_km
+        info["estimated_optical_size"] = optical_size
+        use_diffusion = share > 0.05 or optical_size > 5.0
         info["chosen"] = "reference_pattern+diffusion" if use_diffusion else "reference_pattern"
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)

@@ -200,7 +200,8 @@ def build_reference_pattern(
         rank_w2, rank_pair = _path_weights(offsets, h, _quantised(g_t), _quantised(rf), phase_model,
                                            s_q, _quantised(r), dtype)
         # contribution in the uniform space: sun attenuation relative to P, attenuation between voxels
-        contrib2 = rank_w2 * sig * torch.exp(sig * (centre * s_q).sum(-1) - sig * dist_c)
+        # (one exponent: s . o <= |o|, so it is <= 0 and cannot overflow, even at 100 km^-1)
+        contrib2 = rank_w2 * sig * torch.exp(sig * ((centre * s_q).sum(-1) - dist_c))
         order2 = torch.argsort(contrib2, descending=True)
         cum2 = torch.cumsum(contrib2[order2], 0)
         total2 = float(cum2[-1])
@@ -224,8 +225,10 @@ def build_reference_pattern(
         for start in range(0, N, rows):
             j1 = torch.arange(start, min(N, start + rows))
             o_sum = (offsets[j1][:, None, :] + offsets[None]).to(dtype) * h  # P2 - P (km)
-            c3 = (rank_pair(j1[:, None], all_j[None, :]) * sig**2 * torch.exp(sig * (o_sum * s_q).sum(-1))
-                  * torch.exp(-sig * (dist_c[j1][:, None] + dist_c[None])))
+            # one exponent, <= 0 by the triangle inequality (two factors exp(+a) exp(-b) overflowed to
+            # inf x 0 = nan in float32 at 90 km^-1: a tau-100 slab's 3rd order came out 1e11x too bright)
+            c3 = (rank_pair(j1[:, None], all_j[None, :]) * sig**2
+                  * torch.exp(sig * ((o_sum * s_q).sum(-1) - dist_c[j1][:, None] - dist_c[None])))
             total3 += float(c3.sum())
             flat = c3.reshape(-1)
             v, idx = torch.topk(flat, min(flat.numel(), 200_000))

@@ -209,3 +209,17 @@ def test_stochastic_selection_is_unbiased_over_seeds():
     p2, _ = apply_reference_pattern(sigma, t_sun, (h, h, h), pat, correction="paper")
     ratio = float(p2[inner].mean() / full2[inner].mean())
     assert ratio == pytest.approx(pat.stats["ratio"] * pat.stats["kept2_share"], rel=1e-6)
+
+
+def test_pattern_ranking_is_finite_in_optically_thick_voxels():
+    """At 90 km^-1 on 1/8 km voxels (a tau-100 slab on the coarse grid) the uniform-space ranking must
+    not overflow in float32: the kept share is r, not 0 (a nan total made the 3rd order 1e11x too
+    bright through the rescale)."""
+    h = 0.125
+    s = _unit(torch.tensor([math.sin(math.radians(60)), 0.0, 0.5]))
+    r = _unit(torch.tensor([0.0, -0.5, -0.866]))
+    pat = build_reference_pattern(88.9, (h, h, h), s, r, torch.tensor(0.99), torch.tensor(0.85), "henyey_greenstein", 0.0)
+    st = pat.stats
+    assert math.isfinite(st["total3_uniform"]) and math.isfinite(st["total2_uniform"])
+    assert st["kept3_share"] == pytest.approx(0.8, abs=0.02) and st["kept2_share"] == pytest.approx(0.8, abs=0.05)
+    assert torch.isfinite(pat.weight3).all() and torch.isfinite(pat.weight2).all()
