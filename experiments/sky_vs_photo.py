@@ -123,7 +123,6 @@ def main(argv=None) -> int:
 
     # side by side (stacked): rows from the zenith to 20 degrees below the horizon, downsampled
     step = max(1, W // args.width)
-    rows = slice(0, int(H * (110.0 / 180.0)))
     panels = []
     for name, img in imgs.items():
         small = img[::step, ::step]

@@ -131,12 +131,10 @@ class FitParameters:
         """Scales taken from the state: L = s_r = median radius, s_d = median density."""
         c, r, d = (x.detach().double() for x in (state.centres, state.radii, state.densities))
         if c.shape[0]:
-            lo, hi = (c - r[:, None]).min(0).values, (c + r[:, None]).max(0).values
-            L = float((hi - lo).max())
             rs = float(r.median())
             ds = float(d.median()) if float(d.median()) > 0 else 1.0
         else:
-            L, rs, ds = 1.0, 0.3, 1.0
+            rs, ds = 0.3, 1.0
         return FitParameters(tuple(free), c.shape[0], length_scale=max(rs, 1e-3), radius_scale=max(rs, 1e-3),
                              radius_min=max(0.02 * rs, 1e-4), density_scale=ds,
                              extinction_ref=float(state.extinction_scale), azimuth_ref=float(state.sun_azimuth_deg),
