@@ -79,6 +79,7 @@ class RenderSection:
     step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
     multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
     sky_elements: int = spec("int", 0, min=0, doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
+    sky_view_grid: int = spec("int", 16, min=1, max=64, doc="the sky light's phase towards the eye on an n x n grid of view directions interpolated per pixel (1 = the camera's central ray for every pixel, as the paper)")
     max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
     pattern_size: int = spec("int", 11, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
     pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc="cumulative contribution ratio r of kept paths")
@@ -293,7 +294,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
     camera = PinholeCamera(t(c.position), t(c.look_at), t(c.up), c.fov_deg, c.width, c.height)
     r = cfg.render
     settings = RenderSettings(step_voxels=r.step_voxels, multiple_scattering=r.multiple_scattering,
-                              sky_elements=r.sky_elements, pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
+                              sky_elements=r.sky_elements, sky_view_grid=r.sky_view_grid, pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
                               pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
                               ms_downsample=r.ms_downsample, max_order=r.max_order,
                               aerial_perspective=r.aerial_perspective)

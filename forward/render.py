@@ -37,12 +37,18 @@ class RenderSettings:
     multiple_scattering: how orders >= 2 are computed (see ``forward.orders``); "none" = single
         scattering only.
     sky_elements: number K of sky elements for sky light on the cloud (paper eq. 7); 0 = off.
+    sky_view_grid: the element intensities (phase function towards the eye) are computed for an
+        n x n grid of view directions across the image and interpolated bilinearly to every pixel
+        (measured interpolation error: +2.7 % at 7.5 deg node spacing); 1 = the camera's central
+        ray for every pixel, as the paper does (measured: the cumulus's edges 15-17 % too dark at
+        fov 30, docs/sky.md).
     max_orders / pattern options are read by ``forward.orders``.
     """
 
     step_voxels: float = 0.5
     multiple_scattering: str = "none"
     sky_elements: int = 0
+    sky_view_grid: int = 16
     pattern_size: int = 11
     pattern_ratio: float = 0.8
     pattern_paths: int | None = None  # n1 of the paper's stochastic selection; None = all kept paths
@@ -59,6 +65,8 @@ class RenderSettings:
                              f"got {self.multiple_scattering!r}")
         if self.sky_elements < 0:
             raise ValueError(f"render.sky_elements must be >= 0, got {self.sky_elements}")
+        if self.sky_view_grid < 1:
+            raise ValueError(f"render.sky_view_grid must be >= 1, got {self.sky_view_grid}")
 
 
 @dataclass
@@ -115,6 +123,34 @@ def _aerial_perspective(sky, eye, directions, depth, alpha, block: int = 4):
         return F.interpolate(x.permute(2, 0, 1)[None], size=(H, W), mode="bilinear", align_corners=False)[0].permute(1, 2, 0)
 
     return up(t_b), up(in_b)
+
+
+def _view_grid(camera: PinholeCamera, n: int, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(node directions (V, 3), per-pixel bilinear weights (H*W, V)) for an n x n grid of view
+    directions at pixel centres spanning the image (corners included); n = 1: the central ray."""
+    H, W = camera.height, camera.width
+    if n == 1 or H < 2 or W < 2:
+        view = camera.look_at - camera.position
+        return (view / view.norm()).to(dtype)[None], torch.ones(H * W, 1, dtype=dtype)
+    _, d = camera.generate_rays()
+    ix = torch.round(torch.linspace(0, W - 1, n)).long()
+    iy = torch.round(torch.linspace(0, H - 1, n)).long()
+    nodes = d[iy][:, ix].reshape(-1, 3).to(dtype)  # (n * n, 3), row-major over (y, x)
+
+    def axis_weights(count: int, idx: torch.Tensor) -> torch.Tensor:  # (count, n) hat functions
+        pos = torch.arange(count, dtype=dtype)
+        w = torch.zeros(count, n, dtype=dtype)
+        for j in range(n - 1):
+            a, b = float(idx[j]), float(idx[j + 1])
+            inside = (pos >= a) & (pos <= b) if j == n - 2 else (pos >= a) & (pos < b)
+            f = (pos - a) / max(b - a, 1e-9)
+            w[inside, j] = (1 - f)[inside]
+            w[inside, j + 1] = f[inside]
+        return w
+
+    wy, wx = axis_weights(H, iy), axis_weights(W, ix)
+    weights = (wy[:, None, :, None] * wx[None, :, None, :]).reshape(H * W, n * n)
+    return nodes, weights
 
 
 def render(
@@ -178,13 +214,26 @@ def render(
             names.extend([name] * source_field.shape[0])
         lap("multiple_scattering")
 
-    # sky light on the cloud (paper eq. 7), an RGB source per voxel
+    # sky light on the cloud (paper eq. 7): sum_l I_l(view) t_l(x). The K per-voxel transmittances
+    # t_l are interpolated along the rays; the element intensities I_l depend on each pixel's view
+    # direction through the phase function: computed on an n x n grid of directions across the image
+    # and interpolated per pixel. sum_s w_s sum_l t_l I_l = sum_l I_l (sum_s w_s t_l), so the march
+    # composites the K transmittances and the intensities are applied per ray.
+    sky_intensity = None
     if settings.sky_elements > 0:
-        from forward.sky_light import sky_light_source
+        from forward.sky_light import (as_radiance_function, element_intensities, element_transmittances,
+                                       sky_elements)
 
-        sky_src = sky_light_source(extinction, spec, medium, sky, camera, settings.sky_elements)
-        channels.extend(list(sky_src))
-        names.extend(["sky_r", "sky_g", "sky_b"])
+        sun_of_sky = getattr(sky, "sun_direction", None)
+        elements = sky_elements(settings.sky_elements, sun_direction=sun_of_sky, dtype=dtype, device=device)
+        node_dirs, node_weights = _view_grid(camera, settings.sky_view_grid, dtype)
+        node_I = element_intensities(node_dirs, as_radiance_function(sky), elements, g=medium.g,
+                                     phase_model=medium.phase_model, rayleigh_fraction=medium.rayleigh_fraction,
+                                     sun_direction=sun_of_sky).to(dtype)  # (V, K, 3)
+        sky_intensity = albedo * torch.einsum("rv,vkc->rkc", node_weights.to(dtype), node_I)  # (R, K, 3)
+        t_sky = element_transmittances(extinction, spec, elements)  # (K, nx, ny, nz)
+        channels.extend(list(t_sky))
+        names.extend(["sky_t"] * t_sky.shape[0])
         lap("sky_light")
         uses_diffusion = "diffusion" in str(info.get("chosen", settings.multiple_scattering))
         if uses_diffusion:
@@ -227,10 +276,10 @@ def render(
         for name in sun_names:
             sources.append(per_sample[name][:, None] * irradiance)
             comp_names.append(name)
-    if "sky_r" in names:
-        k = names.index("sky_r")
-        sources.append(values[:, k : k + 3].clamp_min(0.0))
-        comp_names.append("sky_light")
+    n_sky_t = names.count("sky_t")
+    if n_sky_t:
+        k = names.index("sky_t")
+        sky_t_samples = values[:, k : k + n_sky_t].clamp(0.0, 1.0)  # composited below, (S, K)
     if "sky_multiple" in names:
         from forward.diffusion import evaluate_directional
 
@@ -238,13 +287,19 @@ def render(
         sky_ms = values[:, k : k + 12].reshape(-1, 3, 4)
         sources.append(evaluate_directional(sky_ms, ray_dir[:, None, :]))
         comp_names.append("sky_multiple")
-    source = torch.cat(sources, 1)  # (S, 3 * n_components)
+    if n_sky_t:
+        sources.append(sky_t_samples)
+    source = torch.cat(sources, 1)  # (S, 3 * n_components [+ K])
     radiance_parts, transmittance, weight = composite(samples, sigma * samples.length, source)
     lap("ray_march")
 
     R = origins.shape[0]
     H, W = camera.height, camera.width
     components = {name: radiance_parts[:, 3 * i : 3 * i + 3].reshape(H, W, 3) for i, name in enumerate(comp_names)}
+    if n_sky_t:  # sum_l I_l(ray) x (the ray's composited transmittance towards element l)
+        composited_t = radiance_parts[:, 3 * len(comp_names):]  # (R, K)
+        sky_first = torch.einsum("rk,rkc->rc", composited_t, sky_intensity)
+        components["sky_light"] = sky_first.reshape(H, W, 3)
     scattered = sum(components.values())
     depth_num = torch.zeros(R, dtype=dtype, device=device).index_add(0, samples.ray_index, weight * samples.t_mid)
     alpha = 1.0 - transmittance

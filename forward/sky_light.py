@@ -330,7 +330,7 @@ def sky_first_order_source(transmittances: torch.Tensor, intensities: torch.Tens
 
 __all__ = [
     "SUPPORTED_K", "SkyElements", "sky_elements", "cube_map_quadrature", "cap_quadrature", "as_radiance_function",
-    "element_intensities", "element_transmittances", "sky_first_order_source",
+    "element_intensities", "element_transmittances", "sky_first_order_source", "sky_light_source",
 ]
 
 

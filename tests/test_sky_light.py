@@ -186,3 +186,36 @@ def test_gradcheck_intensities_wrt_sun_and_g():
 def test_unsupported_K():
     with pytest.raises(ValueError):
         sky_elements(10)
+
+
+def test_sky_light_uses_each_pixels_view_direction():
+    """The element intensities (phase function towards the eye) follow each pixel's ray: a pixel
+    near the edge of a 60 deg image gets the first-order sky light of a narrow camera looking along
+    that pixel's ray (within the interpolation between 9 x 9 view nodes, 7.5 deg apart here: measured
+    +2.7 %), while the paper's central-ray intensities (sky_view_grid = 1) are 20 % off there."""
+    from forward.camera import PinholeCamera
+    from forward.grid import DensityGrid, GridSpec
+    from forward.lights import ConstantSky, Medium, Sun
+    from forward.render import RenderSettings, render
+
+    n = 20
+    spec = GridSpec((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0), (n, n, n))
+    c = spec.voxel_centres(dtype=torch.float64)
+    r2 = ((c - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)) ** 2).sum(-1)
+    grid = DensityGrid((1 - r2 / 0.8).clamp_min(0) ** 2, spec)
+    med = Medium(8.0, 0.99, 0.85, "henyey_greenstein", 0.0)
+    dark = Sun(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=torch.float64))
+    pos = torch.tensor([0.0, -2.5, 1.0], dtype=torch.float64)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    wide = PinholeCamera(pos, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), up, 60.0, 17, 17)
+    _, dirs = wide.generate_rays()
+    i, j = 9, 5  # a cloud pixel ~11 deg off axis, between view nodes (every 2nd pixel here)
+    narrow = PinholeCamera(pos, pos + dirs[i, j].to(torch.float64), up, 1.0, 3, 3)
+    ref = float(render(grid, med, dark, sky, narrow, RenderSettings(sky_elements=26)).components["sky_light"][1, 1, 2])
+    per_pixel = render(grid, med, dark, sky, wide, RenderSettings(sky_elements=26, sky_view_grid=9))
+    central = render(grid, med, dark, sky, wide, RenderSettings(sky_elements=26, sky_view_grid=1))
+    assert float(per_pixel.alpha[i, j]) > 0.5
+    a, b = float(per_pixel.components["sky_light"][i, j, 2]), float(central.components["sky_light"][i, j, 2])
+    assert a == pytest.approx(ref, rel=0.035), (a, ref)
+    assert abs(b / ref - 1) > 0.15, (b, ref)
