@@ -236,3 +236,21 @@ def test_poor_fit_gives_clear_status():
     assert bad.state is not None and bad.metrics["cloud_rel_rmse"] > 1e-6
     good = fit(target, quick(), progress=False)
     assert good.status != FitStatus.poor_fit and good.metrics["cloud_rel_rmse"] < 0.5
+
+
+def test_albedo_bound():
+    """A fitted albedo stays within [albedo_min, 1) whatever the optimiser does, and an initial
+    albedo below the bound is refused with a message naming both options."""
+    target = tiny_target(2, n=2, size=16, res=12)
+    state = CloudState(torch.zeros(1, 3, dtype=torch.float64), torch.ones(1, dtype=torch.float64) * 0.3,
+                       torch.ones(1, dtype=torch.float64), torch.tensor(0.7, dtype=torch.float64),
+                       torch.tensor(0.95, dtype=torch.float64), torch.tensor(30.0, dtype=torch.float64),
+                       torch.tensor(30.0, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64),
+                       torch.tensor(0.0, dtype=torch.float64), torch.zeros(2, dtype=torch.float64),
+                       torch.tensor(1.0, dtype=torch.float64))
+    params = FitParameters.for_state(("albedo",), state, albedo_min=0.9)
+    for x in (-50.0, -3.0, 0.0, 3.0, 50.0):
+        a = float(params.unpack(torch.tensor([x], dtype=torch.float64), state).albedo)
+        assert 0.9 <= a < 1.0 + 1e-12
+    with pytest.raises(CloudfitInputError, match="albedo_min"):
+        fit(target, quick(albedo_init=0.85, albedo_min=0.9), progress=False)

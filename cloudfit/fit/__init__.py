@@ -63,6 +63,12 @@ def build_model(target: Target, options: FitOptions):
 
     dtype = _dtype(options.dtype)
     free = options.free_groups(target.kind)
+    if "albedo" in free and not options.albedo_init > options.albedo_min:
+        from cloudfit.errors import CloudfitInputError
+
+        raise CloudfitInputError("the initial albedo must lie above albedo_min when the albedo is fitted",
+                                 key="fit.albedo_init", expected=f"> {options.albedo_min}", got=options.albedo_init,
+                                 fix="raise albedo_init or lower albedo_min")
     if target.kind == "photo" and "exposure" not in free and not target.exposure_known:
         pass  # the user chose to hold exposure; allowed
     t = lambda v: torch.as_tensor(float(v), dtype=torch.float64)  # noqa: E731
@@ -439,7 +445,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                 u_prior = ck["u_prior"]
                 stage_loss0 = ck["stage_loss0"]
             else:
-                params = FitParameters.for_state(free, state)
+                params = FitParameters.for_state(free, state, albedo_min=options.albedo_min)
                 u_prior = params.pack(state)
                 stage_loss0 = None
             objective = objective_for(state, params, stage, u_prior)
@@ -510,7 +516,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
             if stage < n_stages - 1:
                 if options.prune or options.grow:
                     state = structure_round(state, model, levels_data[level],
-                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s), st),
+                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, albedo_min=options.albedo_min), st),
                                             options, target, structure, stage)
                 checkpoint(stage + 1, 0, state, None, None, None, None)
                 if stop_after is not None and global_it >= stop_after:
@@ -530,7 +536,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         final_obj, _, final_solver = last_objective
         final_params, u_star = final_obj.params, last_u
     else:
-        final_params = FitParameters.for_state(free, state)
+        final_params = FitParameters.for_state(free, state, albedo_min=options.albedo_min)
         final_obj = objective_for(state, final_params, n_stages - 1, None)
         u_star, final_solver = final_params.pack(state), None
     with torch.no_grad():

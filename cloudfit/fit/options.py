@@ -49,6 +49,7 @@ class FitOptions:
     min_radius_px: float = field(default=1.5, metadata=_meta("smallest initial ball radius in pixels", min=0.0))
     g_init: float = field(default=0.7, metadata=_meta("initial asymmetry g", min=-0.98, max=0.98))
     albedo_init: float = field(default=0.95, metadata=_meta("initial albedo", min=0.01, max=0.9999))
+    albedo_min: float = field(default=0.9, metadata=_meta("lower bound of a fitted albedo (water clouds in visible light: 0.99-0.99999; with single scattering the albedo trades off against g, and unbounded fits drifted to 0.7-0.8)", min=0.0, max=0.999))
     depth_km: float | None = field(default=None, metadata=_meta("initial ball depth (default: camera to look_at; photos: photo_distance_km)", min=0.0, min_exclusive=True))
     prune: bool = field(default=True, metadata=_meta("remove balls the image does not need"))
     prune_tol: float = field(default=0.002, metadata=_meta("a ball is removed when removing it raises the loss by less than this fraction", min=0.0))
