@@ -67,6 +67,14 @@ def apply_operator(D: torch.Tensor, sigma_a: torch.Tensor, phi: torch.Tensor, sp
     return _apply(_face_coeffs(D, cloud, spacing), sigma_a, phi, spacing, cloud)
 
 
+def _face_differences(x: torch.Tensor, axis: int) -> torch.Tensor:
+    """x_left - x_right across every face along ``axis`` (n_axis + 1 faces, zero outside the grid);
+    x (..., nx, ny, nz)."""
+    pp = _pad_axis(x, axis)
+    n = x.shape[axis - 3] + 1
+    return pp.narrow(axis - 3, 0, n) - pp.narrow(axis - 3, 1, n)
+
+
 def _face_coeffs(D, cloud, spacing) -> list[torch.Tensor]:
     """The three axes' face coefficients divided by h^2 (constant during a solve)."""
     return [_face_coeff(D, cloud, axis, spacing[axis]) / spacing[axis] ** 2 for axis in range(3)]
@@ -76,9 +84,8 @@ def _apply(ks, sigma_a, phi, spacing, cloud):
     phi_c = phi * cloud
     out = cloud * sigma_a * phi_c + (1 - cloud) * phi
     for axis in range(3):
-        pp = _pad_axis(phi_c, axis)
         n, ax = cloud.shape[axis], axis - 3
-        flux = ks[axis] * (pp.narrow(ax, 0, n + 1) - pp.narrow(ax, 1, n + 1))  # h x (flux / h) / h
+        flux = ks[axis] * _face_differences(phi_c, axis)  # (face flux) / h
         out = out + cloud * (flux.narrow(ax, 1, n) - flux.narrow(ax, 0, n))
     return out
 
@@ -131,7 +138,6 @@ class _Solve(torch.autograd.Function):
             x, it, res = conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter, tol)
         ctx.save_for_backward(D, sigma_a, x, cloud)
         ctx.spacing, ctx.max_iter, ctx.tol = spacing, max_iter, tol
-        ctx.mark_non_differentiable  # noqa: B018 (documentation: x is differentiable)
         _Solve.last_info = dict(cg_iterations=it, cg_residual=res)
         return x
 
@@ -155,11 +161,7 @@ class _Solve(torch.autograd.Function):
                 ks = _face_coeffs(D_in, cloud, spacing)
                 cot = []
                 for axis in range(3):
-                    n, ax = cloud.shape[axis], axis - 3
-                    pl, px = _pad_axis(lc, axis), _pad_axis(xc, axis)
-                    dl = pl.narrow(ax, 0, n + 1) - pl.narrow(ax, 1, n + 1)
-                    dx = px.narrow(ax, 0, n + 1) - px.narrow(ax, 1, n + 1)
-                    prod = dl * dx
+                    prod = _face_differences(lc, axis) * _face_differences(xc, axis)
                     cot.append(-prod.sum(tuple(range(prod.dim() - 3))) if prod.dim() > 3 else -prod)
                 (g_D,) = torch.autograd.grad(ks, D_in, grad_outputs=cot, create_graph=create_graph)
         if g_sigma is not None and g_sigma.dim() > 3:  # several right-hand sides share D and sigma_a
@@ -186,12 +188,9 @@ def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor
     from.)"""
     out = []
     phi_c = phi * cloud
-    for axis in range(3):
-        h = spacing[axis]
-        k = _face_coeff(D, cloud, axis, h)
-        pp = _pad_axis(phi_c, axis)
+    for axis, k in enumerate(_face_coeffs(D, cloud, spacing)):
         n, ax = D.shape[axis], axis - 3
-        flux = -k * (pp.narrow(ax, 1, n + 1) - pp.narrow(ax, 0, n + 1)) / h
+        flux = k * spacing[axis] * _face_differences(phi_c, axis)  # -D dphi/dx on the faces
         out.append(0.5 * (flux.narrow(ax, 0, n) + flux.narrow(ax, 1, n)) * cloud)
     return torch.stack(out, -4)
 
@@ -269,25 +268,3 @@ def evaluate_directional(src: torch.Tensor, ray_direction: torch.Tensor) -> torc
     """J = src[..., 0] - src[..., 1:4] . r, clamped at 0, for per-sample sources (..., 4) and ray
     directions (..., 3) (unit, from the eye)."""
     return (src[..., 0] - (src[..., 1:4] * ray_direction).sum(-1)).clamp_min(0.0)
-
-
-def diffusion_multiple_scattering(
-    extinction: torch.Tensor,
-    sun_transmittance: torch.Tensor,
-    spacing,
-    sun_direction: torch.Tensor,
-    view_direction: torch.Tensor,
-    albedo,
-    mean_cosine,
-    max_iter: int = 400,
-    tol: float = 1e-6,
-    min_extinction: float | None = None,
-    source_is_reduced: bool = False,
-) -> tuple[torch.Tensor, dict]:
-    """J_ms (nx, ny, nz): source of all orders >= 2 towards a camera whose rays all have direction
-    ``view_direction`` (``diffusion_source`` evaluated at one direction; ``sun_direction`` is not
-    needed, the sun enters through ``sun_transmittance``)."""
-    src, info = diffusion_source(extinction, sun_transmittance, spacing, albedo, mean_cosine, max_iter, tol,
-                                 min_extinction, source_is_reduced)
-    r = (view_direction / view_direction.norm()).to(src.dtype)
-    return evaluate_directional(src.movedim(0, -1), r), info

@@ -221,17 +221,11 @@ def render(
     # composites the K transmittances and the intensities are applied per ray.
     sky_intensity = None
     if settings.sky_elements > 0:
-        from forward.sky_light import (as_radiance_function, element_intensities, element_transmittances,
-                                       sky_elements)
+        from forward.sky_light import sky_light_terms
 
-        sun_of_sky = getattr(sky, "sun_direction", None)
-        elements = sky_elements(settings.sky_elements, sun_direction=sun_of_sky, dtype=dtype, device=device)
         node_dirs, node_weights = _view_grid(camera, settings.sky_view_grid, dtype)
-        node_I = element_intensities(node_dirs, as_radiance_function(sky), elements, g=medium.g,
-                                     phase_model=medium.phase_model, rayleigh_fraction=medium.rayleigh_fraction,
-                                     sun_direction=sun_of_sky).to(dtype)  # (V, K, 3)
-        sky_intensity = albedo * torch.einsum("rv,vkc->rkc", node_weights.to(dtype), node_I)  # (R, K, 3)
-        t_sky = element_transmittances(extinction, spec, elements)  # (K, nx, ny, nz)
+        t_sky, node_I = sky_light_terms(extinction, spec, medium, sky, node_dirs, settings.sky_elements)
+        sky_intensity = torch.einsum("rv,vkc->rkc", node_weights.to(dtype), node_I)  # (R, K, 3)
         channels.extend(list(t_sky))
         names.extend(["sky_t"] * t_sky.shape[0])
         lap("sky_light")

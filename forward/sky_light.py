@@ -330,25 +330,24 @@ def sky_first_order_source(transmittances: torch.Tensor, intensities: torch.Tens
 
 __all__ = [
     "SUPPORTED_K", "SkyElements", "sky_elements", "cube_map_quadrature", "cap_quadrature", "as_radiance_function",
-    "element_intensities", "element_transmittances", "sky_first_order_source", "sky_light_source",
+    "element_intensities", "element_transmittances", "sky_first_order_source", "sky_light_terms",
 ]
 
 
-def sky_light_source(extinction: torch.Tensor, spec: GridSpec, medium, sky, camera, K: int) -> torch.Tensor:
-    """Per-voxel first-order sky-light source J_sky (3, nx, ny, nz), radiance units (paper eq. 7).
-
-    The element intensities are computed for the camera's central ray, as the paper does for its
-    eye-aligned voxels; the per-voxel transmittances are exact O(voxels) sweeps. When the sky has a
-    sun direction (the atmosphere's sky), an extra element around the sun carries the aureole with
-    the sun's transmittance."""
+def sky_light_terms(extinction: torch.Tensor, spec: GridSpec, medium, sky, view_directions: torch.Tensor,
+                    K: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two factors of the first-order sky light (paper eq. 7), J_sky = sum_l I_l(view) t_l(x):
+    per-voxel transmittances t (K', nx, ny, nz) towards every element (exact O(voxels) sweeps) and
+    albedo x element intensities (V, K', 3) for V view directions (V, 3) (unit, camera -> scene).
+    The renderer evaluates the intensities on a grid of view directions across the image
+    (``RenderSettings.sky_view_grid``; the paper uses the central ray for every pixel). When the sky
+    has a sun direction (the atmosphere's sky), an extra element around the sun carries the aureole
+    with the sun's transmittance (K' = K + 1)."""
     dtype, device = extinction.dtype, extinction.device
     sun_dir = getattr(sky, "sun_direction", None)
     elements = sky_elements(K, sun_direction=sun_dir, dtype=dtype, device=device)
-    view = camera.look_at - camera.position
-    view = (view / view.norm()).to(dtype)
-    intensities = element_intensities(view, as_radiance_function(sky), elements, g=medium.g,
+    intensities = element_intensities(view_directions.to(dtype), as_radiance_function(sky), elements, g=medium.g,
                                       phase_model=medium.phase_model, rayleigh_fraction=medium.rayleigh_fraction,
-                                      sun_direction=sun_dir)  # (K, 3)
-    t = element_transmittances(extinction, spec, elements)  # (K, nx, ny, nz)
+                                      sun_direction=sun_dir).to(dtype)  # (V, K', 3)
     albedo = torch.as_tensor(medium.albedo, dtype=dtype, device=device)
-    return albedo * torch.einsum("kxyz,kc->cxyz", t, intensities.to(dtype))
+    return element_transmittances(extinction, spec, elements), albedo * intensities
