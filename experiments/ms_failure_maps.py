@@ -30,7 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from forward.camera import PinholeCamera  # noqa: E402
-from forward.grid import DensityGrid, GridSpec  # noqa: E402
+from forward.grid import slab_grid  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.montecarlo import slab_radiance  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
@@ -47,15 +47,6 @@ GS = [0.5, 0.7, 0.85, 0.95]
 ALBEDOS = [0.9, 0.99, 0.999, 0.99999]
 BASE = dict(tau=10.0, g=0.85, albedo=0.99)
 METHODS = ["none", "reference_pattern", "diffusion", "reference_pattern+diffusion", "auto"]
-
-
-def slab_grid(nz=16, half=1.5):
-    h = 1.0 / nz
-    nxy = int(round(2 * half / h))
-    spec = GridSpec((-half, -half, -h), (half, half, 1 + h), (nxy, nxy, nz + 2))
-    v = torch.zeros(spec.shape)
-    v[:, :, 1 : 1 + nz] = 1.0
-    return DensityGrid(v, spec)
 
 
 def sun():

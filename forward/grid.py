@@ -89,3 +89,16 @@ def sample_grid(values: torch.Tensor, spec: GridSpec, points: torch.Tensor, padd
     out = F.grid_sample(vol, coords, mode="bilinear", padding_mode=padding, align_corners=False)
     out = out.reshape(vol.shape[1], -1)
     return out[0].reshape(lead) if single else out.t().reshape(*lead, vol.shape[1])
+
+
+def slab_grid(nz: int = 16, half: float = 1.5, nxy: int | None = None, dtype=torch.float32) -> DensityGrid:
+    """A homogeneous slab of density 1, 1 km thick (z in [0, 1] km) and 2 x ``half`` km wide, on ``nz``
+    cells through its thickness with one empty cell layer below and above; ``nxy`` cells across
+    (default: square voxels). The renderer's counterpart of the plane-parallel Monte Carlo slab
+    (``forward.montecarlo.slab_radiance``), used by the multiple-scattering tests and experiments."""
+    hz = 1.0 / nz
+    nxy = int(round(2 * half / hz)) if nxy is None else int(nxy)
+    spec = GridSpec((-half, -half, -hz), (half, half, 1 + hz), (nxy, nxy, nz + 2))
+    v = torch.zeros(spec.shape, dtype=dtype)
+    v[:, :, 1 : 1 + nz] = 1.0
+    return DensityGrid(v, spec)

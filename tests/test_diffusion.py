@@ -11,7 +11,7 @@ import torch
 from forward.camera import PinholeCamera
 from forward.diffusion import (_face_coeff, _pad_axis, apply_operator, diffusion_source, evaluate_directional,
                                face_fluxes, solve_diffusion)
-from forward.grid import DensityGrid, GridSpec
+from forward.grid import DensityGrid, GridSpec, slab_grid
 from forward.lights import ConstantSky, Medium, Sun
 from forward.montecarlo import slab_radiance
 from forward.render import RenderSettings, render
@@ -76,16 +76,6 @@ def test_face_fluxes_at_a_clear_air_face_are_the_marshak_flux():
     assert float(F[0][1:-1].abs().max()) == 0.0 and float(F[1][:, 1:-1].abs().max()) == 0.0
 
 
-def _slab_grid(nz=16, half=3.0, nxy=32):
-    """A 1 km slab, h = 1/16 km vertically; 6 km wide so that its sides (Marshak faces) do not drain
-    the centre column (the MC slab is infinite)."""
-    hz = 1.0 / nz
-    spec = GridSpec((-half, -half, -hz), (half, half, 1 + hz), (nxy, nxy, nz + 2))
-    v = torch.zeros(spec.shape, dtype=torch.float64)
-    v[:, :, 1 : 1 + nz] = 1.0
-    return DensityGrid(v, spec)
-
-
 # (tau, rel. tolerance of R, of T): measured R +2.6 % / T -7.6 % at tau 10, R +0.4 % / T +5.3 % at
 # tau 30, R -19 % / T +21 % at tau 100 (6 optical depths per fine voxel: a resolution limit; 32 cells
 # through the slab give R -3 %); MC 2-sigma ~ 1 %
@@ -102,7 +92,9 @@ def test_slab_fluxes_match_monte_carlo(tau, tol_r, tol_t):
     mc = slab_radiance(tau, albedo, g, "henyey_greenstein", mu0, [0.5], [0.0], n_photons=20000, seed=11, max_order=4)
     R_mc = float(mc["reflectance_per_order"][2:].sum())
     T_mc = float(mc["transmittance_per_order"][2:].sum())
-    grid = _slab_grid()
+    # 6 km wide so that the slab's sides (Marshak faces) do not drain the centre column (the MC slab
+    # is infinite)
+    grid = slab_grid(16, half=3.0, nxy=32, dtype=torch.float64)
     sun = torch.tensor([math.sin(math.radians(60)), 0.0, mu0], dtype=torch.float64)
     ext = grid.values * tau
     tau_sun = optical_depth_towards(ext, grid.spec, sun)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from forward.camera import PinholeCamera
-from forward.grid import DensityGrid, GridSpec
+from forward.grid import slab_grid
 from forward.lights import ConstantSky, Medium, Sun
 from forward.reference_pattern import apply_reference_pattern, build_reference_pattern
 from forward.render import RenderSettings, render
@@ -96,15 +96,6 @@ def test_pattern_second_order_equals_brute_force_double_sum():
 # ---------------------------------------------------------------------------------------------------
 
 
-def _slab(nz=16, half=1.5):
-    hz = 1.0 / nz
-    nxy = int(round(2 * half / hz))
-    spec = GridSpec((-half, -half, -hz), (half, half, 1 + hz), (nxy, nxy, nz + 2))
-    v = torch.zeros(spec.shape)
-    v[:, :, 1 : 1 + nz] = 1.0
-    return DensityGrid(v, spec)
-
-
 def _camera(mu, phi):
     """Camera seeing light that leaves the slab along (mu, phi) in slab_radiance's convention."""
     sn = math.sqrt(1 - mu * mu)
@@ -145,7 +136,7 @@ SLAB_CASES = {
 def test_slab_orders_within_measured_tolerance(case):
     c = SLAB_CASES[case]
     med = Medium(c["tau"], 0.99, 0.85, "henyey_greenstein", 0.0)
-    out = render(_slab(), med, _SUN, ConstantSky(torch.zeros(3)), _camera(c["mu"], c["phi"]),
+    out = render(slab_grid(), med, _SUN, ConstantSky(torch.zeros(3)), _camera(c["mu"], c["phi"]),
                  RenderSettings(multiple_scattering="reference_pattern+diffusion"))
     comp = {k: float(v[1, 1].mean()) for k, v in out.components.items()}
     o2, o3 = comp["sun_order2"], comp["sun_order3"]
@@ -166,7 +157,7 @@ def test_slab_orders_within_measured_tolerance(case):
 # of the diffusion there is right and not tested as "thin".)
 @pytest.mark.parametrize("tau,expected", [(0.1, "reference_pattern"), (30.0, "reference_pattern+diffusion")])
 def test_auto_chooses_by_thickness(tau, expected):
-    grid = _slab(nz=8, half=1.0)
+    grid = slab_grid(nz=8, half=1.0)
     med = Medium(tau, 0.99, 0.85, "henyey_greenstein", 0.0)
     out = render(grid, med, _SUN, ConstantSky(torch.zeros(3)), _camera(0.866, math.pi),
                  RenderSettings(multiple_scattering="auto", ms_downsample=1, pattern_size=7))
