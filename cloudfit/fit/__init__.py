@@ -69,8 +69,6 @@ def build_model(target: Target, options: FitOptions):
         raise CloudfitInputError("the initial albedo must lie above albedo_min when the albedo is fitted",
                                  key="fit.albedo_init", expected=f"> {options.albedo_min}", got=options.albedo_init,
                                  fix="raise albedo_init or lower albedo_min")
-    if target.kind == "photo" and "exposure" not in free and not target.exposure_known:
-        pass  # the user chose to hold exposure; allowed
     t = lambda v: torch.as_tensor(float(v), dtype=torch.float64)  # noqa: E731
     if target.scene_cfg is not None:
         from cloudfit.scene import build_scene
