@@ -127,14 +127,14 @@ class OptimistixSolver(StageSolver):
 
         d = super().state_dict()
         d["jax_state"] = serialise_pytree(self.state)
-        d["y"] = np.asarray(self.y).copy()
+        d["y"] = torch.as_tensor(np.asarray(self.y, dtype=np.float64).copy())
         return d
 
     def load_state_dict(self, d):
         from cloudfit.fit.checkpoint import deserialise_pytree
 
         super().load_state_dict(d)
-        self.y = jnp.asarray(d["y"])
+        self.y = jnp.asarray(np.asarray(d["y"], dtype=np.float64))
         self.state = deserialise_pytree(d["jax_state"], self.state)
 
 

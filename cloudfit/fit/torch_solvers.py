@@ -96,9 +96,11 @@ class AdamSolver(StageSolver):
         super().load_state_dict(d)
         self.u = d["u"].clone().requires_grad_(True)
         self.opt = torch.optim.Adam([self.u], lr=self.options.lr)
-        self.opt.load_state_dict(d["opt"])
+        # the scheduler's constructor sets the rate to its step-0 value: build it first, then restore
+        # the optimizer (its param groups carry the current rate) and the scheduler's counter
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, _Schedule(self.WARMUP, self.options.lr_decay,
                                                                              self.n_iters))
+        self.opt.load_state_dict(d["opt"])
         self.sched.load_state_dict(d["sched"])
 
 
