@@ -229,6 +229,12 @@ def main(argv: list[str] | None = None) -> int:
     except (CloudfitInputError, OSError) as exc:
         print(f"cloudfit: error: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:  # a request refused by the memory budget (forward.budget), already one line
+        budget = sys.modules.get("forward.budget")
+        if budget is None or not isinstance(exc, budget.MemoryBudgetError):
+            raise
+        print(f"cloudfit: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("cloudfit: interrupted", file=sys.stderr)
         return 130

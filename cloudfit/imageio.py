@@ -151,8 +151,18 @@ def auto_exposure(rgb: np.ndarray, percentile: float = 99.0) -> float:
     return float(np.log2(0.9 / level)) if level > 0 else 0.0
 
 
-def read_image_linear(path: str | os.PathLike) -> np.ndarray:
-    """Any target image as linear float32 RGB (H, W, 3): EXR as stored, PNG/JPEG sRGB-decoded to [0, 1]."""
+def read_image_linear(path: str | os.PathLike, min_size: int | None = None) -> np.ndarray:
+    """Any target image as linear float32 RGB (H, W, 3): EXR as stored, PNG/JPEG sRGB-decoded to [0, 1].
+
+    ``min_size``: the caller needs no more than about this many pixels on the longer edge, so a JPEG
+    is decoded at the largest DCT reduction (1/2, 1/4, 1/8) that keeps at least ``4 x min_size``
+    (a 48 MP photo never becomes a 48 MP float array) and other formats are reduced by an integer
+    box filter right after decoding. The EXIF orientation is applied. The decoded size is checked
+    against the memory budget (``forward.budget``) before decoding."""
+    from PIL import ImageOps
+
+    from forward.budget import check_memory
+
     p = Path(path)
     if p.suffix.lower() == ".exr":
         return read_exr(p)["RGB"]
@@ -160,7 +170,24 @@ def read_image_linear(path: str | os.PathLike) -> np.ndarray:
         raise CloudfitInputError("image file not found", file=str(p))
     try:
         with Image.open(p) as im:
-            arr = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+            if min_size is not None and im.format == "JPEG":
+                w, h = im.size
+                want = 4 * int(min_size)
+                if max(w, h) > want:
+                    im.draft("RGB", (max(1, w * want // max(w, h)), max(1, h * want // max(w, h))))
+            w, h = im.size
+            check_memory(float(w) * h * 3 * 8 * 3, f"decoding a {w}x{h} image", "use a smaller image")
+            im = ImageOps.exif_transpose(im)
+            rgb = im.convert("RGB")
+            if min_size is not None:
+                factor = max(1, max(rgb.size) // (4 * int(min_size)))
+                if factor > 1:
+                    rgb = rgb.reduce(factor)
+            arr = np.asarray(rgb, dtype=np.float64) / 255.0
+    except CloudfitInputError:
+        raise
     except Exception as exc:
+        if type(exc).__name__ == "MemoryBudgetError":
+            raise
         raise CloudfitInputError(f"not a readable image ({exc})", file=str(p)) from None
     return srgb_to_linear(arr).astype(np.float32)

@@ -59,6 +59,9 @@ def sky_image(sun_elevation_deg: float, sun_azimuth_deg: float, width: int = 102
     """The model sky as a float32 (height, width, 3) linear RGB equirectangular image (the
     ``AtmosphereSky`` LUT defaults to (elevation, relative azimuth) nodes no finer than the image,
     at most 128 x 128)."""
+    from forward.budget import check_memory
+
+    check_memory(float(width) * height * 4 * 3 * 10, f"a {width}x{height} sky image", "lower --width / --height")
     if lut_size is None:
         lut_size = (max(16, min(128, 2 * (height // 4))), max(16, min(128, width // 4)))
     sun = direction_from_angles(float(sun_elevation_deg), float(sun_azimuth_deg)).to(torch.float32)

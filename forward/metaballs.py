@@ -87,6 +87,12 @@ def voxelize_metaballs(
     """
     _check_balls(centres, radii, densities)
     device, dtype = centres.device, centres.dtype
+    from forward.budget import check_memory
+
+    itemsize = torch.finfo(dtype).bits // 8
+    check_memory(spec.num_voxels * itemsize * 6.0 + max_elements * itemsize * 12.0,
+                 f"voxelising the metaballs on {spec.shape[0]}x{spec.shape[1]}x{spec.shape[2]} voxels",
+                 "lower density.resolution")
     nx, ny, nz = spec.shape
     lo = torch.tensor(spec.lower, dtype=dtype, device=device)
     h = torch.tensor(spec.spacing, dtype=dtype, device=device)

@@ -47,11 +47,22 @@ class RaySamples:
 
 
 def ray_samples(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
-                step: float) -> RaySamples:
-    """Cut each ray's [t_near, t_far] into ceil(length / step) equal segments (<= step km each)."""
+                step: float, bytes_per_segment: float = 0.0) -> RaySamples:
+    """Cut each ray's [t_near, t_far] into ceil(length / step) equal segments (<= step km each).
+
+    ``bytes_per_segment`` > 0: the segment count is checked against the memory budget
+    (``forward.budget``) before anything of that size is allocated."""
     with torch.no_grad():
         span = (t_far - t_near).clamp_min(0.0)
-        counts = torch.ceil(span / step).long()
+        count_f = torch.ceil(span.double() / float(step))
+        if bytes_per_segment > 0:
+            from forward.budget import check_memory
+
+            total = float(count_f.sum())
+            check_memory(total * bytes_per_segment,
+                         f"the ray march ({total:.3g} segments of {step:.3g} km)",
+                         "raise render.step_voxels or lower the image size")
+        counts = count_f.long()
         counts = torch.where(span > 1e-9, counts.clamp_min(1), torch.zeros_like(counts))
         num_rays = origins.shape[0]
         ray_index = torch.repeat_interleave(torch.arange(num_rays, device=origins.device), counts)

@@ -153,6 +153,19 @@ def _view_grid(camera: PinholeCamera, n: int, dtype) -> tuple[torch.Tensor, torc
     return nodes, weights
 
 
+def _check_render_memory(density: DensityGrid, settings: RenderSettings) -> None:
+    """Refuse (``forward.budget``) a render whose grid-sized arrays would not fit: about 24 for the
+    optical properties, the sun sweep and its backward, 2 per sky element, 60 for multiple scattering."""
+    from forward.budget import check_memory
+
+    itemsize = torch.finfo(density.values.dtype).bits // 8
+    per_voxel = 24 + 2 * settings.sky_elements + (60 if settings.multiple_scattering != "none" else 0)
+    nx, ny, nz = density.spec.shape
+    check_memory(float(density.spec.num_voxels) * itemsize * per_voxel,
+                 f"rendering a {nx}x{ny}x{nz} grid ({per_voxel} grid-sized arrays)",
+                 "lower density.resolution (or render.sky_elements, render.multiple_scattering)")
+
+
 def render(
     density: DensityGrid,
     medium: Medium,
@@ -176,6 +189,7 @@ def render(
             metaballs' bounding spheres, ``forward.metaballs.ray_metaball_hull``).
     """
     settings = settings or RenderSettings()
+    _check_render_memory(density, settings)
     timings: dict[str, float] = {}
     info: dict[str, object] = {}
     spec = density.spec
@@ -238,6 +252,9 @@ def render(
             names.extend(["sky_multiple"] * 12)
             lap("sky_multiple_scattering")
 
+    # the per-segment arrays: the sampled channels, points, sources and what autograd keeps of them
+    itemsize = torch.finfo(dtype).bits // 8
+    bytes_per_segment = itemsize * (3 * len(channels) + 48)
     voxel_data = torch.stack(channels, 0)
 
     # camera rays
@@ -249,7 +266,7 @@ def render(
         t_near = torch.maximum(t_near, ray_hull[0].to(dtype))
         t_far = torch.minimum(t_far, ray_hull[1].to(dtype))
     step = settings.step_voxels * min(spec.spacing)
-    samples = ray_samples(origins, directions, t_near, t_far, step)
+    samples = ray_samples(origins, directions, t_near, t_far, step, bytes_per_segment)
     lap("rays")
 
     # per-sample values

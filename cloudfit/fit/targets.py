@@ -197,7 +197,7 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
         if alpha is not None:
             alpha = alpha.astype(np.float64)
     else:
-        img = read_image_linear(p).astype(np.float64)
+        img = read_image_linear(p, None if scene is not None or kind == "render" else max_size).astype(np.float64)
     if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 4 or img.shape[1] < 4:
         raise CloudfitInputError("target must be an RGB image of at least 4x4 pixels", file=str(p), got=img.shape)
     if not np.isfinite(img).all():
