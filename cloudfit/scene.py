@@ -87,6 +87,8 @@ class RenderSection:
     pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
     ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering computed on a grid this many times coarser")
     aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
+    first_order: str = spec("str", "exact", choices=("exact", "midpoint"), doc="single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain midpoint march (faster, 10-80 % low at sigma h 0.5-4)")
+    sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc="first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest")
     dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
     device: str = spec("str", "auto", choices=("auto", "cpu", "cuda"), doc="auto = cuda when present")
 
@@ -297,7 +299,8 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
                               sky_elements=r.sky_elements, sky_view_grid=r.sky_view_grid, pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
                               pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
                               ms_downsample=r.ms_downsample, max_order=r.max_order,
-                              aerial_perspective=r.aerial_perspective)
+                              aerial_perspective=r.aerial_perspective, first_order=r.first_order,
+                              sun_near_voxels=r.sun_near_voxels)
     return SceneTensors(grid, medium, sun, sky, camera, settings, metaballs)
 
 

@@ -26,6 +26,7 @@ from forward.phase import phase_function
 from forward.raymarch import composite, ray_box_interval, ray_samples
 from forward.transmittance import optical_depth_towards
 
+FIRST_ORDER_METHODS = ("exact", "midpoint")
 MULTIPLE_SCATTERING_METHODS = ("none", "reference_pattern", "reference_pattern+diffusion", "diffusion", "auto")
 
 
@@ -56,6 +57,8 @@ class RenderSettings:
     ms_downsample: int = 2
     max_order: int = 3
     aerial_perspective: bool = True
+    first_order: str = "exact"
+    sun_near_voxels: float = 8.0
 
     def __post_init__(self) -> None:
         if not self.step_voxels > 0:
@@ -65,6 +68,10 @@ class RenderSettings:
                              f"got {self.multiple_scattering!r}")
         if self.sky_elements < 0:
             raise ValueError(f"render.sky_elements must be >= 0, got {self.sky_elements}")
+        if self.first_order not in FIRST_ORDER_METHODS:
+            raise ValueError(f"render.first_order must be one of {FIRST_ORDER_METHODS}, got {self.first_order!r}")
+        if not 0.0 < self.sun_near_voxels <= 64.0:
+            raise ValueError(f"render.sun_near_voxels must be in (0, 64], got {self.sun_near_voxels}")
         if self.sky_view_grid < 1:
             raise ValueError(f"render.sky_view_grid must be >= 1, got {self.sky_view_grid}")
 
@@ -275,7 +282,15 @@ def render(
     ray_dir = directions[samples.ray_index]
     cos_sun = (ray_dir * sun_dir).sum(-1)
     phase = phase_function(cos_sun, medium.g, medium.phase_model, medium.rayleigh_fraction)
-    single = albedo * phase * torch.exp(-values[:, 1].clamp_min(0.0))  # per unit irradiance
+    if settings.first_order == "exact":
+        from forward.first_order import exact_single_scattering
+
+        dtau, sun_factor, fo_info = exact_single_scattering(samples, origins, directions, extinction, tau_sun, spec,
+                                                            sun_dir, sigma, settings.sun_near_voxels)
+        info["first_order"] = fo_info
+    else:
+        dtau, sun_factor = sigma * samples.length, torch.exp(-values[:, 1].clamp_min(0.0))
+    single = albedo * phase * sun_factor  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
     sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_")))
@@ -301,7 +316,7 @@ def render(
     if n_sky_t:
         sources.append(sky_t_samples)
     source = torch.cat(sources, 1)  # (S, 3 * n_components [+ K])
-    radiance_parts, transmittance, weight = composite(samples, sigma * samples.length, source)
+    radiance_parts, transmittance, weight = composite(samples, dtau, source)
     lap("ray_march")
 
     R = origins.shape[0]

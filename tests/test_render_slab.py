@@ -76,3 +76,54 @@ def test_background_is_sky_through_transmittance():
     res = render(grid, medium, sun, sky, cam)
     assert torch.allclose(res.components["background"], sky.radiance * res.transmittance[..., None])
     assert torch.allclose(res.transmittance[2, 2], torch.exp(torch.tensor(-2.0, dtype=torch.float64)), rtol=1e-3)
+
+
+def thick_slab(nz, sigma_h, cubic, dtype=torch.float64):
+    """Slab 1 km thick on ``nz`` cells holding ``sigma_h`` optical depth each, 12 km wide; cubic voxels
+    or flat ones (0.5 km across)."""
+    h = THICK / nz
+    half = 6.0
+    nxy = int(round(2 * half / h)) if cubic else 24
+    spec = GridSpec((-half, -half, -h), (half, half, THICK + h), (nxy, nxy, nz + 2))
+    values = torch.zeros(spec.shape, dtype=dtype)
+    values[:, :, 1 : 1 + nz] = 1.0
+    tau = sigma_h * nz
+    return DensityGrid(values, spec), Medium(tau / THICK, 0.9, 0.7, "henyey_greenstein", 0.0), tau
+
+
+def _slab_error(grid, medium, tau, sun_zenith, view_zenith, reflect, first_order):
+    sz = math.radians(sun_zenith)
+    sun_dir = torch.tensor([math.sin(sz), 0.0, math.cos(sz)], dtype=torch.float64)
+    vz = math.radians(view_zenith)
+    target = torch.tensor([0.0, 0.0, 0.5 * THICK], dtype=torch.float64)
+    side = 1.0 if reflect else -1.0
+    pos = target + 3.0 * torch.tensor([0.0, -math.sin(vz), side * math.cos(vz)], dtype=torch.float64)
+    cam = PinholeCamera(pos, target, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 4.0, 7, 7)
+    res = render(grid, medium, Sun(sun_dir, torch.ones(3, dtype=torch.float64)),
+                 ConstantSky(torch.zeros(3, dtype=torch.float64)), cam, RenderSettings(first_order=first_order))
+    _, d = cam.generate_rays()
+    mu = -side * d[..., 2]
+    p = phase_function((d * sun_dir).sum(-1), 0.7, "henyey_greenstein", 0.0)
+    expected = analytic(torch.tensor(tau, dtype=torch.float64), 0.9, p, torch.tensor(math.cos(sz), dtype=torch.float64),
+                        mu, reflect)
+    return float(((res.radiance[..., 0] - expected).abs() / expected)[2:5, 2:5].max())
+
+
+@pytest.mark.parametrize("sigma_h", [1.25, 4.0])
+@pytest.mark.parametrize("sun_zenith, view_zenith", [(0.0, 50.0), (60.0, 20.0), (75.0, 50.0)])
+@pytest.mark.parametrize("reflect", [True, False])
+def test_single_scattering_exact_in_optically_thick_voxels(sigma_h, sun_zenith, view_zenith, reflect):
+    """First order within 1 % of the analytic slab at sigma h up to 4 per voxel (flat voxels: the sun
+    sweep runs along z; forward/first_order.py). The plain midpoint march is 30-85 % off here."""
+    grid, medium, tau = thick_slab(16, sigma_h, cubic=False)
+    err = _slab_error(grid, medium, tau, sun_zenith, view_zenith, reflect, "exact")
+    assert err < 0.01, f"exact first order off by {err:.4f}"
+
+
+@pytest.mark.parametrize("sun_zenith, view_zenith", [(0.0, 20.0), (60.0, 50.0), (75.0, 20.0)])
+def test_single_scattering_exact_in_thick_cubic_voxels(sun_zenith, view_zenith):
+    """Cubic voxels (the sweep runs along x for an oblique sun), reflection, sigma h = 2: within 1 %;
+    the midpoint march is over 10 % low in every one of these cases."""
+    grid, medium, tau = thick_slab(16, 2.0, cubic=True)
+    assert _slab_error(grid, medium, tau, sun_zenith, view_zenith, True, "exact") < 0.01
+    assert _slab_error(grid, medium, tau, sun_zenith, view_zenith, True, "midpoint") > 0.10
