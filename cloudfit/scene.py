@@ -87,6 +87,8 @@ class RenderSection:
     pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
     ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering computed on a grid this many times coarser")
     aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
+    ordinates_n: int = spec("int", 4, min=2, max=16, doc="multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to degree n - 1, delta-M at degree n)")
+    ordinates_tol: float = spec("float", 1e-3, min=0.0, max=1.0, min_exclusive=True, doc="discrete_ordinates: relative residual of the GMRES solve")
     first_order: str = spec("str", "exact", choices=("exact", "midpoint"), doc="single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain midpoint march (faster, 10-80 % low at sigma h 0.5-4)")
     sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc="first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest")
     dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
@@ -300,7 +302,8 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
                               pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
                               ms_downsample=r.ms_downsample, max_order=r.max_order,
                               aerial_perspective=r.aerial_perspective, first_order=r.first_order,
-                              sun_near_voxels=r.sun_near_voxels)
+                              sun_near_voxels=r.sun_near_voxels, ordinates_n=r.ordinates_n,
+                              ordinates_tol=r.ordinates_tol)
     return SceneTensors(grid, medium, sun, sky, camera, settings, metaballs)
 
 

@@ -127,6 +127,20 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         info["estimated_optical_size"] = optical_size
         use_diffusion = share > 0.05 or optical_size > 5.0
         info["chosen"] = "reference_pattern+diffusion" if use_diffusion else "reference_pattern"
+    if method == "discrete_ordinates":
+        from forward.ordinates import ordinates_source, scaled_extinction_factor
+
+        n = settings.ordinates_n
+        dt = torch.float64
+        factor = scaled_extinction_factor(medium, medium.albedo, n).to(tau_sun.dtype)
+        scaled_t = downsample_seen_by_scatterers(torch.exp(-factor * tau_sun.clamp_min(0.0)), extinction, spec,
+                                                 settings.ms_downsample)
+        coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
+                                        scaled_t.to(dt), sun_direction.to(dt), n=n, tol=settings.ordinates_tol)
+        info["ordinates"] = oinfo
+        info["ordinates_extinction_factor"] = float(factor)
+        info["_ordinates_factor_tensor"] = factor  # sigma' / sigma, differentiable (albedo, g)
+        parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)
         # the similarity-scaled beam T^(1 - albedo g_m), averaged as the scatterers see it

@@ -27,7 +27,8 @@ from forward.raymarch import composite, ray_box_interval, ray_samples
 from forward.transmittance import optical_depth_towards
 
 FIRST_ORDER_METHODS = ("exact", "midpoint")
-MULTIPLE_SCATTERING_METHODS = ("none", "reference_pattern", "reference_pattern+diffusion", "diffusion", "auto")
+MULTIPLE_SCATTERING_METHODS = ("none", "reference_pattern", "reference_pattern+diffusion", "diffusion",
+                               "discrete_ordinates", "auto")
 
 
 @dataclass
@@ -59,6 +60,8 @@ class RenderSettings:
     aerial_perspective: bool = True
     first_order: str = "exact"
     sun_near_voxels: float = 8.0
+    ordinates_n: int = 4
+    ordinates_tol: float = 1e-3
 
     def __post_init__(self) -> None:
         if not self.step_voxels > 0:
@@ -72,6 +75,10 @@ class RenderSettings:
             raise ValueError(f"render.first_order must be one of {FIRST_ORDER_METHODS}, got {self.first_order!r}")
         if not 0.0 < self.sun_near_voxels <= 64.0:
             raise ValueError(f"render.sun_near_voxels must be in (0, 64], got {self.sun_near_voxels}")
+        if not 2 <= self.ordinates_n <= 16:
+            raise ValueError(f"render.ordinates_n must be in 2..16, got {self.ordinates_n}")
+        if not 0.0 < self.ordinates_tol < 1.0:
+            raise ValueError(f"render.ordinates_tol must be in (0, 1), got {self.ordinates_tol}")
         if self.sky_view_grid < 1:
             raise ValueError(f"render.sky_view_grid must be >= 1, got {self.sky_view_grid}")
 
@@ -293,7 +300,7 @@ def render(
     single = albedo * phase * sun_factor  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
-    sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_")))
+    sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_") and n != "sun_ordinates"))
     if sun_names:
         from forward.orders import sources_at_samples
 
@@ -317,11 +324,23 @@ def render(
         sources.append(sky_t_samples)
     source = torch.cat(sources, 1)  # (S, 3 * n_components [+ K])
     radiance_parts, transmittance, weight = composite(samples, dtau, source)
+    scaled_parts = {}
+    if "sun_ordinates" in names:
+        # the discrete-ordinates orders >= 2 belong to the delta-M scaled medium: integrated with
+        # sigma' = factor x sigma (forward/ordinates.py)
+        from forward.ordinates import evaluate_harmonics
+
+        idx = [k for k, m in enumerate(names) if m == "sun_ordinates"]
+        j_do = evaluate_harmonics(values[:, idx], -ray_dir).clamp_min(0.0)  # light travelling to the eye
+        factor = info.pop("_ordinates_factor_tensor")
+        rad_do, _, _ = composite(samples, factor * dtau, j_do[:, None] * irradiance)
+        scaled_parts["sun_ordinates"] = rad_do
     lap("ray_march")
 
     R = origins.shape[0]
     H, W = camera.height, camera.width
     components = {name: radiance_parts[:, 3 * i : 3 * i + 3].reshape(H, W, 3) for i, name in enumerate(comp_names)}
+    components.update({name: v.reshape(H, W, 3) for name, v in scaled_parts.items()})
     if n_sky_t:  # sum_l I_l(ray) x (the ray's composited transmittance towards element l)
         composited_t = radiance_parts[:, 3 * len(comp_names):]  # (R, K)
         sky_first = torch.einsum("rk,rkc->rc", composited_t, sky_intensity)

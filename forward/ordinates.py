@@ -1,0 +1,445 @@
+"""Discrete ordinates for the orders >= 2 (``render.multiple_scattering = "discrete_ordinates"``): a
+deterministic radiative-transfer solve whose angular resolution can be raised until it converges.
+
+The method is SHDOM's in its essentials (Evans 1998), on the coarse multiple-scattering grid:
+
+* **delta-M scaling** of the phase function at the angular resolution: with Legendre moments chi_l
+  of the phase function (chi_0 = 1) and L = n - 1 the highest degree kept, the forward peak
+  f = chi_{L+1} is taken out of the scattering, sigma' = (1 - albedo f) sigma,
+  albedo' = (1 - f) albedo / (1 - albedo f), chi'_l = (chi_l - f) / (1 - f);
+* **discrete ordinates**: a product quadrature of n Gauss-Legendre cosines x 2n azimuths (K = 2 n^2
+  directions), exact for products of spherical harmonics up to degree 2n - 1;
+* **spherical-harmonics source**: the source function in direction Omega is
+  J(x, Omega) = albedo' sum_lm chi'_l phi_lm(x) Y_lm(Omega) + albedo' p'(Omega . -s) E T'(x),
+  with phi_lm the moments of the diffuse radiance and the last term the first scattering of the
+  delta-M scaled sun beam T' = exp(-tau'_sun);
+* **short characteristics**: every direction is swept plane by plane along its dominant axis
+  (upwind to downwind); a cell centre's radiance comes from the point where its characteristic
+  crosses the previous plane (bilinear interpolation there) with the exact integral of a source
+  linear along the characteristic;
+* **Krylov solve**: the moments solve (I - T) phi = b, with T a sweep of the scattering source and
+  b the sweep of the beam source (and of the sky's radiance entering at the grid faces), by
+  restarted GMRES; gradients by the adjoint solve (``implicit_linear_solve``), never through the
+  iterations.
+
+The camera integrates the orders >= 2 source albedo' sum chi'_l phi_lm Y_lm(view) with the scaled
+extinction sigma' (the TMS idea: single scattering is the renderer's exact first order with the full
+phase function; only orders >= 2 come from the scaled solve). Cost per sweep: O(K voxels (L+1)^2);
+memory: O(K voxels) for the per-direction attenuation factors plus O(restart x (L+1)^2 voxels) for
+GMRES.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+
+import torch
+import torch.nn.functional as F
+
+# ---------------------------------------------------------------------------------------------
+# angles: quadrature, spherical harmonics, Legendre moments, delta-M
+
+
+def quadrature(n: int, dtype=torch.float64, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Product quadrature: n Gauss-Legendre cosines x 2n azimuths. Returns directions (K, 3) and
+    weights (K,) summing to 4 pi, K = 2 n^2."""
+    mu_t, w_t = _gauss_legendre(int(n))
+    mu = torch.tensor(mu_t, dtype=dtype, device=device)
+    wmu = torch.tensor(w_t, dtype=dtype, device=device)
+    n_phi = 2 * int(n)
+    phi = (torch.arange(n_phi, dtype=dtype, device=device) + 0.5) * (2 * math.pi / n_phi)
+    s = torch.sqrt((1 - mu * mu).clamp_min(0.0))
+    dirs = torch.stack([s[:, None] * torch.cos(phi)[None, :], s[:, None] * torch.sin(phi)[None, :],
+                        mu[:, None].expand(-1, n_phi)], -1).reshape(-1, 3)
+    weights = (wmu[:, None] * (2 * math.pi / n_phi)).expand(-1, n_phi).reshape(-1)
+    return dirs, weights
+
+
+def real_spherical_harmonics(l_max: int, dirs: torch.Tensor) -> torch.Tensor:
+    """Orthonormal real spherical harmonics Y_lm of the unit vectors ``dirs`` (..., 3), degree
+    0..l_max, m = -l..l in that order: (..., (l_max + 1)^2). The addition theorem holds:
+    sum_m Y_lm(a) Y_lm(b) = (2 l + 1) / (4 pi) P_l(a . b)."""
+    x = dirs[..., 2].clamp(-1.0, 1.0)
+    s = torch.sqrt((1 - x * x).clamp_min(0.0))
+    phi = torch.atan2(dirs[..., 1], dirs[..., 0])
+    P = {}
+    for m in range(l_max + 1):
+        pmm = torch.ones_like(x)
+        for k in range(1, m + 1):
+            pmm = pmm * (2 * k - 1) * s
+        P[(m, m)] = pmm
+        if m + 1 <= l_max:
+            P[(m + 1, m)] = x * (2 * m + 1) * pmm
+        for l in range(m + 2, l_max + 1):
+            P[(l, m)] = ((2 * l - 1) * x * P[(l - 1, m)] - (l + m - 1) * P[(l - 2, m)]) / (l - m)
+    out = []
+    for l in range(l_max + 1):
+        for m in range(-l, l + 1):
+            am = abs(m)
+            norm = math.sqrt((2 * l + 1) / (4 * math.pi) * math.factorial(l - am) / math.factorial(l + am))
+            if m == 0:
+                out.append(norm * P[(l, 0)])
+            elif m > 0:
+                out.append(math.sqrt(2) * norm * P[(l, am)] * torch.cos(am * phi))
+            else:
+                out.append(math.sqrt(2) * norm * P[(l, am)] * torch.sin(am * phi))
+    return torch.stack(out, -1)
+
+
+def degree_of_each_harmonic(l_max: int) -> list[int]:
+    return [l for l in range(l_max + 1) for _ in range(2 * l + 1)]
+
+
+def legendre_polynomials(l_max: int, x: torch.Tensor) -> torch.Tensor:
+    """P_0..P_l_max at x: (l_max + 1, ...)."""
+    p = [torch.ones_like(x), x]
+    for l in range(2, l_max + 1):
+        p.append(((2 * l - 1) * x * p[-1] - (l - 1) * p[-2]) / l)
+    return torch.stack(p[: l_max + 1], 0)
+
+
+@functools.lru_cache(maxsize=8)
+def _gauss_legendre(nodes: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    import numpy as np
+
+    mu, w = np.polynomial.legendre.leggauss(nodes)  # an eigenvalue problem: cached
+    return tuple(mu.tolist()), tuple(w.tolist())
+
+
+def phase_moments(medium, l_max: int, nodes: int = 1024, dtype=torch.float64) -> torch.Tensor:
+    """Legendre moments chi_l = 2 pi int p(mu) P_l(mu) dmu of the medium's phase function (chi_0 = 1
+    for a normalised one), l = 0..l_max, by Gauss-Legendre quadrature (differentiable in g)."""
+    from forward.phase import phase_function
+
+    mu_t, w_t = _gauss_legendre(int(nodes))
+    mu = torch.tensor(mu_t, dtype=dtype)
+    w = torch.tensor(w_t, dtype=dtype)
+    g = torch.as_tensor(medium.g, dtype=dtype)
+    rf = torch.as_tensor(medium.rayleigh_fraction, dtype=dtype)
+    p = phase_function(mu, g, medium.phase_model, rf)
+    return 2 * math.pi * (legendre_polynomials(l_max, mu) * (p * w)[None, :]).sum(-1)
+
+
+def delta_m(chi: torch.Tensor, l_max: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Delta-M truncation at degree l_max: (f, chi'_0..l_max) with f = chi_{l_max + 1}."""
+    f = chi[l_max + 1]
+    return f, (chi[: l_max + 1] - f) / (1 - f)
+
+
+# ---------------------------------------------------------------------------------------------
+# the sweep
+
+
+def _stencil_weights(delta: torch.Tensor) -> torch.Tensor:
+    """Bilinear weights of offsets -1, 0, +1 for a lateral offset |delta| <= 1 (in cells): (K, 3)."""
+    pos = delta.clamp_min(0.0)
+    neg = (-delta).clamp_min(0.0)
+    return torch.stack([neg, 1.0 - pos - neg, pos], -1)
+
+
+def _interp(x: torch.Tensor, W: torch.Tensor, pad_value: torch.Tensor | None) -> torch.Tensor:
+    """x (C, K, a, b) sampled at each direction's lateral offset: sum_uv W[k, u, v] x[., k, i + u, j + v]
+    with values beyond the plane = ``pad_value`` (C, K) (or 0)."""
+    C, K, a, b = x.shape
+    if pad_value is None:
+        xp = F.pad(x, (1, 1, 1, 1))
+    else:
+        pv = pad_value[:, :, None, None]
+        xp = F.pad(x - pv, (1, 1, 1, 1)) + pv
+    out = None
+    for u in range(3):
+        for v in range(3):
+            term = W[None, :, u, v, None, None] * xp[:, :, u : u + a, v : v + b]
+            out = term if out is None else out + term
+    return out
+
+
+class SweepGeometry:
+    """Everything about a sweep that depends on the grid, the extinction and the directions but not
+    on the source: per direction group (dominant axis, sign) the stencil weights and, per cell, the
+    characteristic's attenuation e = exp(-dtau) and the linear-source factors A = 1 - (1 - e)/dtau,
+    B = (1 - e)/dtau - e (so I = I_up e + S A + S_up B)."""
+
+    def __init__(self, sigma: torch.Tensor, spacing, dirs: torch.Tensor):
+        self.shape = tuple(sigma.shape)
+        self.groups = []
+        h = [float(v) for v in spacing]
+        d = dirs.to(sigma.dtype)
+        scaled = d.abs() / torch.tensor(h, dtype=d.dtype, device=d.device)
+        axis = scaled.argmax(-1)
+        for a in range(3):
+            for sign in (1, -1):
+                idx = torch.nonzero((axis == a) & ((d[:, a] > 0) if sign > 0 else (d[:, a] < 0))).squeeze(1)
+                if idx.numel() == 0:
+                    continue
+                others = [q for q in range(3) if q != a]
+                Dg = d[idx]
+                L = h[a] / Dg[:, a].abs()  # km along the characteristic between two planes
+                db = -Dg[:, others[0]] * L / h[others[0]]
+                dc = -Dg[:, others[1]] * L / h[others[1]]
+                W = _stencil_weights(db)[:, :, None] * _stencil_weights(dc)[:, None, :]  # (Kg, 3, 3)
+                perm = [a] + others
+                sig = sigma.permute(*perm)  # (n, nb, nc)
+                if sign < 0:
+                    sig = sig.flip(0)
+                prev = torch.cat([torch.zeros_like(sig[:1]), sig[:-1]], 0)  # plane upstream, 0 outside
+                sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W, None)  # (n, Kg, nb, nc)
+                dtau = L[None, :, None, None] * 0.5 * (sig[:, None] + sig_up)
+                e = torch.exp(-dtau)
+                small = dtau < 1e-6
+                safe = torch.where(small, torch.ones_like(dtau), dtau)
+                phi1 = torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
+                self.groups.append(dict(idx=idx, perm=perm, sign=sign, W=W, e=e, A=1.0 - phi1, B=phi1 - e))
+
+
+def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, source_coeff: torch.Tensor | None,
+          beam: torch.Tensor | None, beam_phase: torch.Tensor | None, boundary: torch.Tensor | None) -> torch.Tensor:
+    """One transport sweep: the moments (C, M, nx, ny, nz) of the radiance that a given source
+    function produces.
+
+    Args:
+        geometry: ``SweepGeometry`` of the grid, scaled extinction and directions.
+        Y: (K, M) spherical harmonics of the directions; weights: (K,) quadrature weights.
+        source_coeff: (C, M, nx, ny, nz) source-function coefficients (J = sum_m c_m Y_m), or None.
+        beam: (C, nx, ny, nz) beam source amplitude with per-direction factor ``beam_phase`` (K,), or None.
+        boundary: (C, K) radiance entering the grid in each direction (0 if None).
+    """
+    parts = []
+    for gr in geometry.groups:
+        idx, perm, sign = gr["idx"], gr["perm"], gr["sign"]
+        Yg, wYg = Y[idx], weights[idx, None] * Y[idx]
+        Kg = idx.numel()
+
+        def perm_field(x):  # (C, ..., nx, ny, nz) -> planes first in sweep order
+            lead = x.dim() - 3
+            y = x.permute(*range(lead), *[lead + p for p in perm])
+            return y.flip(lead) if sign < 0 else y
+
+        src = perm_field(source_coeff) if source_coeff is not None else None
+        bm = perm_field(beam) if beam is not None else None
+        bp = beam_phase[idx] if beam_phase is not None else None
+        n = geometry.shape[perm[0]]
+        C = (src if src is not None else bm if bm is not None else boundary).shape[0]
+        plane_shape = tuple(geometry.shape[p] for p in perm[1:])
+        bc = boundary[:, idx] if boundary is not None else None
+        I_prev, S_prev = None, None
+        planes = []
+        for i in range(n):
+            S = Y.new_zeros((C, Kg) + plane_shape)
+            if src is not None:
+                S = S + torch.einsum("km,cmab->ckab", Yg, src[:, :, i])
+            if bm is not None:
+                S = S + bm[:, i][:, None] * bp[None, :, None, None]
+            if I_prev is None:
+                shape = (C, Kg) + tuple(S.shape[2:])
+                I_up = bc[:, :, None, None].expand(shape) if bc is not None else S.new_zeros(shape)
+                S_up = torch.zeros_like(S)
+            else:
+                I_up = _interp(I_prev, gr["W"], bc)
+                S_up = _interp(S_prev, gr["W"], None)
+            I = I_up * gr["e"][i][None] + S * gr["A"][i][None] + S_up * gr["B"][i][None]
+            planes.append(torch.einsum("km,ckab->cmab", wYg, I))
+            I_prev, S_prev = I, S
+        moments = torch.stack(planes, 2)  # (C, M, n, nb, nc) in sweep order
+        if sign < 0:
+            moments = moments.flip(2)
+        inverse = [perm.index(q) for q in range(3)]
+        parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
+    return sum(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Krylov solve with an adjoint
+
+
+def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_iter: int = 300):
+    """Restarted GMRES for A x = b (flat tensors; matvec(x) = A x). Returns (x, info) with
+    info = dict(iterations, relative_residual, converged)."""
+    x = torch.zeros_like(b)
+    bnorm = float(b.norm())
+    if bnorm == 0.0:
+        return x, dict(iterations=0, relative_residual=0.0, converged=True)
+    total = 0
+    rel = 1.0
+    while total < max_iter:
+        r = b - matvec(x)
+        beta = float(r.norm())
+        rel = beta / bnorm
+        if rel <= tol:
+            break
+        m = min(restart, max_iter - total)
+        V = [r / beta]
+        H = torch.zeros(m + 1, m, dtype=torch.float64)
+        g = torch.zeros(m + 1, dtype=torch.float64)
+        g[0] = beta
+        cs = torch.zeros(m, dtype=torch.float64)
+        sn = torch.zeros(m, dtype=torch.float64)
+        k_used = 0
+        for k in range(m):
+            w = matvec(V[k])
+            for j in range(k + 1):
+                H[j, k] = float(torch.dot(w, V[j]))
+                w = w - H[j, k].to(w.dtype) * V[j]
+            H[k + 1, k] = float(w.norm())
+            for j in range(k):  # apply the previous rotations
+                t = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
+                H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
+                H[j, k] = t
+            denom = math.hypot(float(H[k, k]), float(H[k + 1, k]))
+            cs[k], sn[k] = (1.0, 0.0) if denom == 0 else (H[k, k] / denom, H[k + 1, k] / denom)
+            H[k, k] = cs[k] * H[k, k] + sn[k] * H[k + 1, k]
+            H[k + 1, k] = 0.0
+            g[k + 1] = -sn[k] * g[k]
+            g[k] = cs[k] * g[k]
+            total += 1
+            k_used = k + 1
+            rel = abs(float(g[k + 1])) / bnorm
+            if rel <= tol or float(torch.as_tensor(H[k, k]).abs()) == 0.0:
+                break
+            if float(H.new_tensor(0.0) + (w.norm())) == 0.0:
+                break
+            V.append(w / float(w.norm()))
+        y = torch.linalg.solve_triangular(H[:k_used, :k_used], g[:k_used, None], upper=True)[:, 0]
+        for j in range(k_used):
+            x = x + y[j].to(x.dtype) * V[j]
+        if rel <= tol:
+            break
+    final = float((b - matvec(x)).norm()) / bnorm
+    return x, dict(iterations=total, relative_residual=final, converged=final <= 10 * tol)
+
+
+class _ImplicitSolve(torch.autograd.Function):
+    """x = (I - T)^-1 b for T(x, *params) linear in x; backward by the adjoint solve
+    lambda = (I - T^T)^-1 g (T^T from one retained autograd graph of T), grad_b = lambda,
+    grad_params = (dT/dparams)^T lambda."""
+
+    @staticmethod
+    def forward(ctx, b, T, options, *params):
+        shape = b.shape
+        with torch.no_grad():
+            x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **options)
+        ctx.T, ctx.options, ctx.shape = T, options, shape
+        ctx.info = info
+        ctx.save_for_backward(x.reshape(shape), *params)
+        options.setdefault("_info", []).append(info)
+        return x.reshape(shape)
+
+    @staticmethod
+    def backward(ctx, grad_x):
+        x, *params = ctx.saved_tensors
+        shape = ctx.shape
+        with torch.enable_grad():
+            xd = x.detach().requires_grad_(True)
+            pd = [p.detach().requires_grad_(p.requires_grad) for p in params]
+            y = ctx.T(xd, *pd)
+
+            def transpose(v):
+                (gv,) = torch.autograd.grad(y, xd, v.reshape(shape), retain_graph=True)
+                return gv.reshape(-1)
+
+            opts = {k: v for k, v in ctx.options.items() if not k.startswith("_")}
+            lam, _ = gmres(lambda v: v - transpose(v), grad_x.reshape(-1).contiguous(), **opts)
+            lam = lam.reshape(shape)
+            wanted = [p for p in pd if p.requires_grad]
+            grads = torch.autograd.grad(y, wanted, lam, allow_unused=True) if wanted else []
+        it = iter(grads)
+        out = [next(it) if p.requires_grad else None for p in pd]
+        return (lam, None, None, *out)
+
+
+def implicit_linear_solve(T, b: torch.Tensor, params: tuple, **options) -> tuple[torch.Tensor, dict]:
+    """Solve x = T(x, *params) + b (GMRES), differentiable in b and params by the adjoint."""
+    opts = dict(options)
+    x = _ImplicitSolve.apply(b, T, opts, *params)
+    return x, (opts.get("_info") or [{}])[-1]
+
+
+# ---------------------------------------------------------------------------------------------
+# the multiple-scattering source
+
+
+def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_transmittance: torch.Tensor | None,
+                     sun_direction: torch.Tensor | None, n: int = 4, boundary_radiance=None, tol: float = 1e-4,
+                     max_iter: int = 300, restart: int = 30) -> tuple[torch.Tensor, dict]:
+    """Orders >= 2 (sun: the beam's scattering of order >= 2; sky: all orders of the radiance entering
+    at the faces) as source-function coefficients (C, M, nx, ny, nz), M = n^2: evaluate towards a
+    direction v with ``evaluate_harmonics``; integrate along a camera ray with sigma' =
+    ``scaled_extinction_factor`` x sigma.
+
+    Args:
+        sigma: (nx, ny, nz) extinction (km^-1) on the (coarse) grid; spacing: its voxel edges (km).
+        albedo: single-scattering albedo (scalar tensor); medium: for the phase function.
+        scaled_sun_transmittance: (nx, ny, nz) the delta-M scaled beam exp(-tau'_sun) as the grid's
+            scatterers see it, or None (no beam).
+        sun_direction: (3,) towards the sun.
+        n: angular resolution (n cosines x 2n azimuths, spherical harmonics to degree n - 1).
+        boundary_radiance: callable(directions (K, 3) towards the sky) -> (K, C) radiance entering the
+            grid, or None (no sky).
+    Returns:
+        coefficients (C, M, nx, ny, nz) of the orders >= 2 source function (C = 1 for the sun per unit
+        irradiance, 3 for the sky), and info.
+    """
+    from forward.budget import check_memory
+
+    t0 = time.perf_counter()
+    dtype, device = sigma.dtype, sigma.device
+    L = int(n) - 1
+    itemsize = torch.finfo(dtype).bits // 8
+    V = sigma.numel()
+    # per direction and cell: the sweep's e, A, B (kept) and about 6 transient planes' worth; per
+    # harmonic and cell: GMRES's restart vectors
+    check_memory(float(V) * (2 * n * n) * itemsize * 9 + float(V) * n * n * itemsize * (restart + 6),
+                 f"discrete ordinates on {tuple(sigma.shape)} cells x {2 * n * n} directions",
+                 "lower render.ordinates_n or raise render.ms_downsample")
+    dirs, w = quadrature(n, dtype=dtype, device=device)
+    Y = real_spherical_harmonics(L, dirs)
+    chi = phase_moments(medium, L + 1).to(dtype=dtype, device=device)
+    f, chi_s = delta_m(chi, L)
+    albedo = torch.as_tensor(albedo, dtype=dtype, device=device)
+    factor = 1 - albedo * f
+    sigma_s = factor * sigma
+    albedo_s = (1 - f) * albedo / factor
+    degrees = torch.tensor(degree_of_each_harmonic(L), device=device)
+    a_m = albedo_s * chi_s[degrees]  # (M,)
+    geo = SweepGeometry(sigma_s, spacing, dirs)
+    beam = beam_phase = bc = None
+    if scaled_sun_transmittance is not None:
+        s = sun_direction.to(dtype) / sun_direction.to(dtype).norm()
+        cos = (dirs * -s).sum(-1)  # scattering angle from the sun's beam into each direction
+        Pl = legendre_polynomials(L, cos)  # (L + 1, K)
+        lvec = torch.arange(L + 1, dtype=dtype, device=device)
+        beam_phase = (((2 * lvec + 1) / (4 * math.pi) * chi_s)[:, None] * Pl).sum(0)  # truncated p'
+        beam = (albedo_s * scaled_sun_transmittance.to(dtype))[None]
+    if boundary_radiance is not None:
+        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (C, K): light travelling along dirs
+    b = sweep(geo, Y, w, None, beam, beam_phase, bc)  # moments of the first-order (scaled) radiance
+
+    def T(phi, a_m_, sigma_s_):
+        return sweep(geo, Y, w, a_m_[None, :, None, None, None] * phi, None, None, None)
+
+    # the sweep geometry depends on sigma_s: give the adjoint its dependence through a wrapper that
+    # rebuilds the geometry when gradients are needed
+    def T_params(phi, a_m_, sigma_s_):
+        g = geo if not torch.is_grad_enabled() or not sigma_s_.requires_grad else SweepGeometry(sigma_s_, spacing, dirs)
+        return sweep(g, Y, w, a_m_[None, :, None, None, None] * phi, None, None, None)
+
+    phi, info = implicit_linear_solve(T_params, b, (a_m, sigma_s), tol=tol, restart=restart, max_iter=max_iter)
+    coeff = a_m[None, :, None, None, None] * phi
+    info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f),
+                seconds=time.perf_counter() - t0)
+    return coeff, info
+
+
+def scaled_extinction_factor(medium, albedo, n: int, dtype=torch.float64) -> torch.Tensor:
+    """sigma' / sigma = 1 - albedo f of the delta-M scaling at angular resolution n."""
+    chi = phase_moments(medium, n).to(dtype)
+    f = chi[n]
+    return 1 - torch.as_tensor(albedo, dtype=dtype) * f
+
+
+def evaluate_harmonics(coeff: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """sum_m coeff[..., m] Y_m(direction) for per-sample coefficients (S, M) and directions (S, 3)."""
+    l_max = int(round(math.sqrt(coeff.shape[-1]))) - 1
+    return (coeff * real_spherical_harmonics(l_max, directions.to(coeff.dtype))).sum(-1)
