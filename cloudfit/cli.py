@@ -114,6 +114,18 @@ def cmd_sky(args) -> int:
     from cloudfit.imageio import check_writable
     from cloudfit.sky_export import export_sky
 
+    import math
+    from pathlib import Path
+
+    if Path(args.output).suffix.lower() != ".exr":
+        raise CloudfitInputError("output must be an .exr file (the PNG preview is written next to it)",
+                                 file=str(args.output), expected="*.exr", got=Path(args.output).suffix or "(none)")
+    for name, value in (("--sun-elevation", args.sun_elevation), ("--sun-azimuth", args.sun_azimuth),
+                        ("--altitude", args.altitude), ("--ground-albedo", args.ground_albedo)):
+        if not math.isfinite(value):
+            raise CloudfitInputError("must be a finite number", key=name, expected="a finite number", got=value)
+    if not 0.0 <= args.altitude <= 100.0:
+        raise CloudfitInputError("out of range", key="--altitude", expected="0..100 km", got=args.altitude)
     check_writable(args.output, "sky EXR")
     t = time.perf_counter()
     for name, value, lo, hi in (("--width", args.width, 8, 16384), ("--height", args.height, 4, 8192)):
@@ -153,10 +165,21 @@ def cmd_generate(args) -> int:
     return generate_command(args)
 
 
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("cloudfit")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cloudfit", description=(
         "Differentiable cloud rendering and fitting after Nishita, Dobashi & Nakamae (SIGGRAPH 1996). "
         "World units are km, extinction km^-1, +z up; see docs/scene-format.md."))
+    p.add_argument("--version", action="version", version=f"cloudfit {_version()}")
+    p.epilog = "exit codes: 0 done, 2 bad input or refused request (one line on stderr), 3 fit ended poor_fit or failed, 130 interrupted"
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser("render", help="render a scene to linear EXR (+ sRGB PNG preview)",
@@ -222,8 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
-        parser.print_help()
-        return 0
+        parser.print_help(sys.stderr)
+        return 2
     try:
         return int(args.func(args) or 0)
     except (CloudfitInputError, OSError) as exc:

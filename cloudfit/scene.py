@@ -78,7 +78,7 @@ class CameraSection:
 class RenderSection:
     step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
     multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
-    sky_elements: int = spec("int", 0, min=0, doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
+    sky_elements: int = spec("int", 0, choices=(0, 6, 14, 18, 26), doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)")
     sky_view_grid: int = spec("int", 16, min=1, max=64, doc="the sky light's phase towards the eye on an n x n grid of view directions interpolated per pixel (1 = the camera's central ray for every pixel, as the paper)")
     max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
     pattern_size: int = spec("int", 11, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
@@ -192,7 +192,10 @@ def load_scene(path: str | Path) -> SceneConfig:
     if not p.is_file():
         raise CloudfitInputError("scene file not found", file=str(p), fix="check the path")
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CloudfitInputError("not a UTF-8 text file (a TOML file was expected)", file=str(p),
+                                 fix="pass the scene TOML here, not an image or a grid") from None
     except tomllib.TOMLDecodeError as exc:
         raise CloudfitInputError(f"not valid TOML ({exc})", file=str(p)) from None
     return parse_scene(data, file=str(p), base_dir=p.parent)

@@ -82,6 +82,9 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
     source, C = 4; ``sources_at_samples`` subtracts the pattern's orders from it) or "sun_diffusion"
     (diffusion alone, C = 4); and an info dict saying what was done."""
     method = settings.multiple_scattering
+    known = ("reference_pattern", "reference_pattern+diffusion", "diffusion", "discrete_ordinates", "auto")
+    if method not in known:
+        raise ValueError(f"render.multiple_scattering must be one of {known} here, got {method!r}")
     info: dict[str, object] = {"multiple_scattering": method}
     view = camera.look_at - camera.position
     view = (view / view.norm()).to(extinction.dtype)

@@ -203,6 +203,7 @@ def render(
             metaballs' bounding spheres, ``forward.metaballs.ray_metaball_hull``).
     """
     settings = settings or RenderSettings()
+    settings.__post_init__()  # re-validate: fields may have been changed after construction
     _check_render_memory(density, settings)
     timings: dict[str, float] = {}
     info: dict[str, object] = {}

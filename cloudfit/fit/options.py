@@ -167,7 +167,10 @@ class FitOptions:
         if not p.is_file():
             raise CloudfitInputError("options file not found", file=str(p))
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except UnicodeDecodeError:
+            raise CloudfitInputError("not a UTF-8 text file (a TOML file was expected)", file=str(p),
+                                     fix="pass the options TOML here, not an image") from None
         except tomllib.TOMLDecodeError as exc:
             raise CloudfitInputError(f"not valid TOML ({exc})", file=str(p)) from None
         return FitOptions.from_dict(data, file=str(p), base=base)
