@@ -1,0 +1,78 @@
+"""The cumulus preset (sun only: the sky set to black) rendered by cloudfit's methods and by Mitsuba
+3 volpath through the exporter (cloudfit/mitsuba_export.py; Russian roulette off), on the same
+machine. Mitsuba's own noise is measured from independent passes and reported; the comparison is on
+4x4-pixel blocks of the cloud (alpha > 0.5).
+
+    python experiments/mitsuba_cumulus.py [passes] [spp]   # -> docs/data/mitsuba_cumulus.csv
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cloudfit.mitsuba_export import mitsuba_module, render_mitsuba  # noqa: E402
+from cloudfit.presets import preset  # noqa: E402
+from cloudfit.scene import build_scene, parse_scene  # noqa: E402
+from forward.lights import ConstantSky  # noqa: E402
+from forward.render import render  # noqa: E402
+
+OUT = ROOT / "docs" / "data" / "mitsuba_cumulus.csv"
+
+
+def blocks(img, b=4):
+    H, W = img.shape[0] // b * b, img.shape[1] // b * b
+    return img[:H, :W].reshape(H // b, b, W // b, b, -1).mean(axis=(1, 3))
+
+
+def main() -> None:
+    passes = int(sys.argv[1]) if len(sys.argv) > 1 else 4
+    spp = int(sys.argv[2]) if len(sys.argv) > 2 else 128
+    torch.set_num_threads(1)
+    sc = build_scene(parse_scene(preset("cumulus")))
+    sky = ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
+    mi = mitsuba_module()
+    variant = mi.variant()
+    t0 = time.perf_counter()
+    runs = [render_mitsuba(sc.density, sc.medium, sc.sun, sky, sc.camera, spp=spp, seed=1000 + k) for k in range(passes)]
+    t_mi = time.perf_counter() - t0
+    ref = np.mean(runs, 0)
+    alpha = None
+    rows = []
+    for method, n in (("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0), ("discrete_ordinates", 4),
+                      ("discrete_ordinates", 6)):
+        st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2))
+        t = time.perf_counter()
+        res = render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)
+        dt = time.perf_counter() - t
+        img = res.radiance.detach().double().numpy()
+        if alpha is None:
+            alpha = res.alpha.detach().numpy()
+        cloud = blocks(alpha[..., None])[..., 0] > 0.5
+        bo, bm = blocks(img)[cloud], blocks(ref)[cloud]
+        pass_blocks = np.stack([blocks(r)[cloud] for r in runs])
+        noise = float(np.sqrt((pass_blocks.var(0, ddof=1) / passes).mean()) / bm.mean())
+        rows.append(dict(method=method if n == 0 else f"discrete_ordinates n={n}", seconds=round(dt, 2),
+                         mean_bias=round(float(bo.mean() / bm.mean() - 1), 4),
+                         block_rel_rmse=round(float(np.sqrt(((bo - bm) ** 2).mean()) / bm.mean()), 4),
+                         mitsuba_block_noise=round(noise, 4), mitsuba_spp=spp * passes,
+                         mitsuba_seconds=round(t_mi, 1), mitsuba_variant=variant))
+        print(rows[-1], flush=True)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    with open(OUT, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()
