@@ -107,6 +107,12 @@ def _apply_override(cfg, text: str):
     except tomllib.TOMLDecodeError:
         parsed = value
     data.setdefault(section, {})[key] = parsed
+    if section == "sun":  # the sun is given one way: the override replaces the other
+        if key == "direction":
+            data["sun"].pop("elevation_deg", None)
+            data["sun"].pop("azimuth_deg", None)
+        elif key in ("elevation_deg", "azimuth_deg"):
+            data["sun"].pop("direction", None)
     return parse_scene(data, file=cfg.source, base_dir=cfg.base_dir)
 
 

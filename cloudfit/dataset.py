@@ -843,6 +843,9 @@ def _write_atomic(path: Path, data: bytes, fsync: bool = True) -> None:
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
+        from cloudfit.fsutil import publish_mode
+
+        publish_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

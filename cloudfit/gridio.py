@@ -127,6 +127,9 @@ def _atomic_write(path: str | os.PathLike, what: str, write: Callable[[io.Buffer
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        from cloudfit.fsutil import publish_mode
+
+        publish_mode(tmp)
         os.replace(tmp, p)
     except OSError as e:
         _remove_quietly(tmp)
@@ -371,7 +374,9 @@ def load_density_grid(path: str | os.PathLike, lower: Any = None, upper: Any = N
         try:
             values = np.load(p, allow_pickle=False)
         except Exception as e:  # noqa: BLE001
-            raise GridFormatError(f"not a readable .npy array ({type(e).__name__}: {e})", file=str(p)) from e
+            why = "not a numpy .npy array file" if "pickle" in str(e) else f"{type(e).__name__}: {e}"
+            raise GridFormatError(f"not a readable .npy array ({why})", file=str(p),
+                                  fix="save the grid with numpy.save (arrays only) or as .npz") from e
         if lower is None or upper is None:
             raise GridFormatError("a bare .npy grid has no bounds", file=str(p), key="lower" if lower is None else "upper",
                                   expected="grid_lower and grid_upper (km) given with the file", got=None,
@@ -502,6 +507,9 @@ def write_openvdb(path: str | os.PathLike, values: Any, lower: Any = None, upper
     os.close(fd)
     try:
         vdb.write(tmp, grids=[grid])
+        from cloudfit.fsutil import publish_mode
+
+        publish_mode(tmp)
         os.replace(tmp, p)
     except BaseException:
         _remove_quietly(tmp)

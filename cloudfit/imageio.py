@@ -29,6 +29,9 @@ def atomic_path(path: str | os.PathLike):
         os.close(fd)
         try:
             yield tmp
+            from cloudfit.fsutil import publish_mode
+
+            publish_mode(tmp)
             os.replace(tmp, target)
         except BaseException:
             if os.path.exists(tmp):

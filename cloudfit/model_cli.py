@@ -57,6 +57,9 @@ def _write_text_atomic(path: pathlib.Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        from cloudfit.fsutil import publish_mode
+
+        publish_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -156,6 +156,9 @@ def parse_scene(data: dict, file: str | None = None, base_dir: Path | None = Non
     if s.direction is None and (s.elevation_deg is None or s.azimuth_deg is None):
         raise CloudfitInputError("missing sun position", file=file, key="sun",
                                  expected="elevation_deg and azimuth_deg, or direction", got=None)
+    if s.direction is not None and (s.elevation_deg is not None or s.azimuth_deg is not None):
+        raise CloudfitInputError("give the sun either as direction or as elevation_deg + azimuth_deg, not both",
+                                 file=file, key="sun.direction", expected="one of the two", got="both")
     if s.direction is not None and math.sqrt(sum(x * x for x in s.direction)) < 1e-9:
         raise CloudfitInputError("zero vector", file=file, key="sun.direction", expected="a non-zero vector", got=s.direction)
     c: CameraSection = parts["camera"]
@@ -279,6 +282,11 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
         except (OSError, ValueError) as exc:
             raise CloudfitInputError(f"cannot use the density grid ({exc})", file=cfg.source, key="density.grid_file",
                                      fix=f"check {path}") from None
+        if float(np.min(values)) < 0.0:
+            bad = tuple(int(i) for i in np.unravel_index(int(np.argmin(values)), values.shape))
+            raise CloudfitInputError("negative density", file=str(path), key="density.grid_file",
+                                     expected="densities >= 0", got=f"{float(values[bad]):.4g} at index {bad}",
+                                     fix="clip the grid at 0 before saving")
         gspec = GridSpec(tuple(map(float, lower)), tuple(map(float, upper)), tuple(values.shape))
         grid = DensityGrid(t(values) * cfg.density.density_scale, gspec)
 

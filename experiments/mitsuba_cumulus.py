@@ -1,7 +1,8 @@
 """The cumulus preset (sun only: the sky set to black) rendered by cloudfit's methods and by Mitsuba
 3 volpath through the exporter (cloudfit/mitsuba_export.py; Russian roulette off), on the same
 machine. Mitsuba's own noise is measured from independent passes and reported; the comparison is on
-4x4-pixel blocks of the cloud (alpha > 0.5).
+4x4-pixel blocks of the cloud (alpha > 0.5). The Mitsuba passes are kept in out/ and reused by a
+rerun with the same passes and spp.
 
     python experiments/mitsuba_cumulus.py [passes] [spp]   # -> docs/data/mitsuba_cumulus.csv
 """
@@ -42,14 +43,21 @@ def main() -> None:
     sky = ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
     mi = mitsuba_module()
     variant = mi.variant()
-    t0 = time.perf_counter()
-    runs = [render_mitsuba(sc.density, sc.medium, sc.sun, sky, sc.camera, spp=spp, seed=1000 + k) for k in range(passes)]
-    t_mi = time.perf_counter() - t0
+    cache = ROOT / "out" / f"mitsuba_cumulus_{passes}x{spp}.npz"
+    if cache.is_file():  # the reference of an earlier run (same scene, passes and spp)
+        z = np.load(cache)
+        runs, t_mi = list(z["runs"]), float(z["seconds"])
+    else:
+        t0 = time.perf_counter()
+        runs = [render_mitsuba(sc.density, sc.medium, sc.sun, sky, sc.camera, spp=spp, seed=1000 + k) for k in range(passes)]
+        t_mi = time.perf_counter() - t0
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, runs=np.stack(runs), seconds=t_mi)
     ref = np.mean(runs, 0)
     alpha = None
     rows = []
     for method, n in (("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0), ("discrete_ordinates", 4),
-                      ("discrete_ordinates", 6)):
+                      ("discrete_ordinates", 6), ("discrete_ordinates", 8)):
         st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2))
         t = time.perf_counter()
         res = render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)

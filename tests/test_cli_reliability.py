@@ -66,3 +66,72 @@ def test_render_settings_are_validated_at_render():
     with pytest.raises(ValueError, match="step_voxels"):
         render(sc.density, sc.medium, sc.sun, sc.sky, sc.camera, settings)
     assert torch.isfinite(render(sc.density, sc.medium, sc.sun, sc.sky, sc.camera, sc.settings).radiance).all()
+
+
+def test_sun_given_twice_is_refused_and_set_replaces_the_other_form(tmp_path, capsys):
+    from cloudfit.errors import CloudfitInputError
+    from cloudfit.presets import preset
+    from cloudfit.scene import parse_scene
+
+    d = preset("cumulus")
+    d["sun"]["direction"] = [0.0, 0.0, 1.0]
+    with pytest.raises(CloudfitInputError, match="not both"):
+        parse_scene(d)
+    code, err, _ = _run(capsys, "render", "--preset", "cumulus", "-o", str(tmp_path / "a.exr"),
+                        "--set", "sun.direction=[0.0, 0.3, 1.0]", "--set", "camera.width=16", "--set", "camera.height=16")
+    assert code == 0, err
+
+
+def test_negative_grid_density_is_refused(tmp_path):
+    import numpy as np
+
+    from cloudfit.errors import CloudfitInputError
+    from cloudfit.presets import preset
+    from cloudfit.scene import build_scene, parse_scene
+
+    v = np.zeros((8, 8, 8), np.float32)
+    v[3:5, 3:5, 3:5] = 1.0
+    v[4, 4, 4] = -0.5
+    np.savez(tmp_path / "g.npz", density=v, lower=np.array([-1.0, -1.0, 0.0]), upper=np.array([1.0, 1.0, 2.0]))
+    d = preset("cumulus")
+    d["density"] = {"grid_file": "g.npz"}
+    with pytest.raises(CloudfitInputError, match=r"negative density.*\(4, 4, 4\)"):
+        build_scene(parse_scene(d, file=str(tmp_path / "s.toml"), base_dir=tmp_path))
+
+
+def test_text_file_as_npy_gets_no_pickle_advice(tmp_path):
+    from cloudfit.gridio import GridFormatError, load_density_grid
+
+    p = tmp_path / "g.npy"
+    p.write_text("not an array\n")
+    with pytest.raises(GridFormatError) as exc:
+        load_density_grid(p, (0, 0, 0), (1, 1, 1))
+    assert "allow_pickle" not in str(exc.value)
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    import os
+
+    from cloudfit.imageio import write_exr
+
+    old = os.umask(0o022)
+    try:
+        path = write_exr(tmp_path / "x.exr", __import__("numpy").zeros((2, 2, 3), "float32"))
+    finally:
+        os.umask(old)
+    assert (os.stat(path).st_mode & 0o777) == 0o644
+
+
+def test_mask_of_another_shape_is_refused(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from cloudfit.errors import CloudfitInputError
+    from cloudfit.fit.targets import read_mask_file
+
+    Image.fromarray(np.zeros((10, 30), np.uint8)).save(tmp_path / "m.png")
+    with pytest.raises(CloudfitInputError, match="another shape"):
+        read_mask_file(tmp_path / "m.png", (20, 20))
+    Image.fromarray(np.full((40, 40), 255, np.uint8)).save(tmp_path / "m2.png")  # same aspect: resampled
+    cloud, ignore = read_mask_file(tmp_path / "m2.png", (20, 20))
+    assert cloud.shape == (20, 20) and cloud.all()

@@ -141,9 +141,23 @@ def read_mask_file(path: str | Path, shape: tuple[int, int]) -> tuple[np.ndarray
     if not p.is_file():
         raise CloudfitInputError("mask file not found", file=str(p), fix="give a PNG: white = cloud, black = sky")
     try:
+        from PIL import ImageOps
+
         with Image.open(p) as im:
-            m = im.convert("L").resize((shape[1], shape[0]), Image.NEAREST)
+            im = ImageOps.exif_transpose(im)
+            size = im.size
+            m = im.convert("L")
+            if size != (shape[1], shape[0]):
+                # the same picture at another resolution (same aspect) is resampled; anything else is
+                # a mask of another image
+                if abs(size[0] * shape[0] - size[1] * shape[1]) > 0.02 * size[0] * shape[0]:
+                    raise CloudfitInputError("mask has another shape than the target", file=str(p),
+                                             expected=f"{shape[1]}x{shape[0]} (or the same aspect ratio)",
+                                             got=f"{size[0]}x{size[1]}", fix="make the mask from this target")
+                m = m.resize((shape[1], shape[0]), Image.NEAREST)
             a = np.asarray(m)
+    except CloudfitInputError:
+        raise
     except Exception as exc:
         raise CloudfitInputError(f"not a readable mask image ({exc})", file=str(p)) from None
     return a >= 192, (a > 63) & (a < 192)
@@ -196,6 +210,9 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
         alpha = layers.get("A")
         if alpha is not None:
             alpha = alpha.astype(np.float64)
+            if not np.isfinite(alpha).all():
+                raise CloudfitInputError("target image has NaN or infinite alpha pixels", file=str(p), key="A",
+                                         fix="write finite alpha (or none) into the EXR")
     else:
         img = read_image_linear(p, None if scene is not None or kind == "render" else max_size).astype(np.float64)
     if img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 4 or img.shape[1] < 4:
