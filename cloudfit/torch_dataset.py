@@ -70,6 +70,7 @@ class CloudDataset(Dataset):
         self.transform = transform
         self.dtype = dtype
         self.rows = self._load_rows(allow_incomplete)
+        self.component_names = sorted({n for r in self.rows for n in r.get("labels", {}).get("components", [])})
         if indices is not None:
             by_index = {r["index"]: r for r in self.rows}
             missing = [i for i in indices if i not in by_index]
@@ -153,8 +154,10 @@ class CloudDataset(Dataset):
             thr = float(self.meta["config"]["output"]["mask_alpha"])
             item["mask"] = chw(exr["mask"]) if "mask" in exr else chw((exr["A"] > thr).astype(np.float32))
         if "components" in self.aovs:
-            names = row["labels"].get("components", [])
-            item["components"] = {n: chw(exr[n]) for n in names if n in exr}
+            # every sample gets the same keys (the union over the dataset's samples; a light path a
+            # sample's method did not compute is zero), so that a DataLoader can batch them
+            zero = torch.zeros_like(item["image"])
+            item["components"] = {n: chw(exr[n]) if n in exr else zero.clone() for n in self.component_names}
         if self.transform is not None:
             item = self.transform(item)
         return item

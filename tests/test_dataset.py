@@ -488,6 +488,15 @@ def test_torch_dataset_reads_images_labels_masks(reference, tmp_path):
     assert "sun_single" in item["components"]
     assert ds.label_table.shape == (10, 5)
 
+    # samples drawn with different multiple-scattering methods have different light paths: every item
+    # carries the same component keys (zeros where a path was not computed), so they batch
+    methods = {json.loads((ref / "samples" / f"{i:07d}" / "labels.json").read_text())["ms_method_chosen"]
+               for i in range(10)}
+    assert len(methods) > 1, methods
+    comp_loader = torch.utils.data.DataLoader(CloudDataset(ref, aovs=("components",)), batch_size=10)
+    comps = next(iter(comp_loader))["components"]
+    assert "sun_diffusion" in comps and comps["sun_diffusion"].shape == (10, 3, 20, 24)
+
     loader = torch.utils.data.DataLoader(CloudDataset(ref, indices=[1, 4, 7]), batch_size=2, shuffle=False)
     batch = next(iter(loader))
     assert batch["image"].shape == (2, 3, 20, 24) and batch["labels"].shape[0] == 2 and batch["id"] == ["0000001", "0000004"]
