@@ -148,12 +148,8 @@ def _interp(x: torch.Tensor, W: torch.Tensor, pad_value: torch.Tensor | None) ->
     else:
         pv = pad_value[:, :, None, None]
         xp = F.pad(x - pv, (1, 1, 1, 1)) + pv
-    out = None
-    for u in range(3):
-        for v in range(3):
-            term = W[None, :, u, v, None, None] * xp[:, :, u : u + a, v : v + b]
-            out = term if out is None else out + term
-    return out
+    # one grouped 3x3 cross-correlation per direction: out[i, j] = sum_uv W[u, v] xp[i + u, j + v]
+    return F.conv2d(xp, W[:, None].to(xp.dtype), groups=K)
 
 
 class SweepGeometry:
@@ -191,7 +187,10 @@ class SweepGeometry:
                 small = dtau < 1e-6
                 safe = torch.where(small, torch.ones_like(dtau), dtau)
                 phi1 = torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
-                self.groups.append(dict(idx=idx, perm=perm, sign=sign, W=W, e=e, A=1.0 - phi1, B=phi1 - e))
+                A, B = 1.0 - phi1, phi1 - e
+                if sign < 0:  # back to storage order: the sweep indexes planes directly
+                    e, A, B = e.flip(0), A.flip(0), B.flip(0)
+                self.groups.append(dict(idx=idx, perm=perm, sign=sign, W=W, e=e, A=A, B=B))
 
 
 def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, source_coeff: torch.Tensor | None,
@@ -212,10 +211,9 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         Yg, wYg = Y[idx], weights[idx, None] * Y[idx]
         Kg = idx.numel()
 
-        def perm_field(x):  # (C, ..., nx, ny, nz) -> planes first in sweep order
+        def perm_field(x):  # (C, ..., nx, ny, nz) -> the sweep axis first (storage order)
             lead = x.dim() - 3
-            y = x.permute(*range(lead), *[lead + p for p in perm])
-            return y.flip(lead) if sign < 0 else y
+            return x.permute(*range(lead), *[lead + p for p in perm])
 
         src = perm_field(source_coeff) if source_coeff is not None else None
         bm = perm_field(beam) if beam is not None else None
@@ -226,7 +224,8 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         bc = boundary[:, idx] if boundary is not None else None
         I_prev, S_prev = None, None
         planes = []
-        for i in range(n):
+        for step in range(n):
+            i = step if sign > 0 else n - 1 - step  # upwind to downwind
             S = Y.new_zeros((C, Kg) + plane_shape)
             if src is not None:
                 S = S + torch.einsum("km,cmab->ckab", Yg, src[:, :, i])
@@ -237,14 +236,18 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
                 I_up = bc[:, :, None, None].expand(shape) if bc is not None else S.new_zeros(shape)
                 S_up = torch.zeros_like(S)
             else:
-                I_up = _interp(I_prev, gr["W"], bc)
-                S_up = _interp(S_prev, gr["W"], None)
+                if bc is None:  # both with zero padding: one convolution
+                    both = _interp(torch.cat([I_prev, S_prev], 0), gr["W"], None)
+                    I_up, S_up = both[:C], both[C:]
+                else:
+                    I_up = _interp(I_prev, gr["W"], bc)
+                    S_up = _interp(S_prev, gr["W"], None)
             I = I_up * gr["e"][i][None] + S * gr["A"][i][None] + S_up * gr["B"][i][None]
             planes.append(torch.einsum("km,ckab->cmab", wYg, I))
             I_prev, S_prev = I, S
-        moments = torch.stack(planes, 2)  # (C, M, n, nb, nc) in sweep order
         if sign < 0:
-            moments = moments.flip(2)
+            planes.reverse()
+        moments = torch.stack(planes, 2)  # (C, M, n, nb, nc) in storage order
         inverse = [perm.index(q) for q in range(3)]
         parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
     return sum(parts)
