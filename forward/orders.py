@@ -141,7 +141,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                         scaled_t.to(dt), sun_direction.to(dt), n=n, tol=settings.ordinates_tol)
         info["ordinates"] = oinfo
-        info["ordinates_extinction_factor"] = float(factor)
+        info["ordinates_extinction_factor"] = float(factor.detach())
         info["_ordinates_factor_tensor"] = factor  # sigma' / sigma, differentiable (albedo, g)
         parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
     if use_diffusion:

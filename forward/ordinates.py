@@ -430,7 +430,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
 
     phi, info = implicit_linear_solve(T_params, b, (a_m, sigma_s), tol=tol, restart=restart, max_iter=max_iter)
     coeff = a_m[None, :, None, None, None] * phi
-    info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f),
+    info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
                 seconds=time.perf_counter() - t0)
     return coeff, info
 
