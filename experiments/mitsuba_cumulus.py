@@ -4,7 +4,9 @@ machine. Mitsuba's own noise is measured from independent passes and reported; t
 4x4-pixel blocks of the cloud (alpha > 0.5). The Mitsuba passes are kept in out/ and reused by a
 rerun with the same passes and spp.
 
-    python experiments/mitsuba_cumulus.py [passes] [spp]   # -> docs/data/mitsuba_cumulus.csv
+    python experiments/mitsuba_cumulus.py [passes] [spp]       # sun only -> docs/data/mitsuba_cumulus.csv
+    python experiments/mitsuba_cumulus.py [passes] [spp] sky   # sun + the preset's constant sky, 26
+                                                               # sky elements -> mitsuba_cumulus_sky.csv
 """
 
 from __future__ import annotations
@@ -38,12 +40,13 @@ def blocks(img, b=4):
 def main() -> None:
     passes = int(sys.argv[1]) if len(sys.argv) > 1 else 4
     spp = int(sys.argv[2]) if len(sys.argv) > 2 else 128
+    with_sky = len(sys.argv) > 3 and sys.argv[3] == "sky"
     torch.set_num_threads(1)
     sc = build_scene(parse_scene(preset("cumulus")))
-    sky = ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
+    sky = sc.sky if with_sky else ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
     mi = mitsuba_module()
     variant = mi.variant()
-    cache = ROOT / "out" / f"mitsuba_cumulus_{passes}x{spp}.npz"
+    cache = ROOT / "out" / f"mitsuba_cumulus_{passes}x{spp}{'_sky' if with_sky else ''}.npz"
     if cache.is_file():  # the reference of an earlier run (same scene, passes and spp)
         z = np.load(cache)
         runs, t_mi = list(z["runs"]), float(z["seconds"])
@@ -58,7 +61,8 @@ def main() -> None:
     rows = []
     for method, n in (("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0), ("discrete_ordinates", 4),
                       ("discrete_ordinates", 6), ("discrete_ordinates", 8)):
-        st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2))
+        st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2),
+                                 sky_elements=26 if with_sky else 0)
         t = time.perf_counter()
         res = render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)
         dt = time.perf_counter() - t
@@ -75,8 +79,9 @@ def main() -> None:
                          mitsuba_block_noise=round(noise, 4), mitsuba_spp=spp * passes,
                          mitsuba_seconds=round(t_mi, 1), mitsuba_variant=variant))
         print(rows[-1], flush=True)
+    out = OUT.with_name("mitsuba_cumulus_sky.csv") if with_sky else OUT
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    with open(OUT, "w", newline="") as f:
+    with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)

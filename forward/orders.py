@@ -202,3 +202,24 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     j, info = diffusion_source(sigma_c, reduced, cspec.spacing, medium.albedo, gm, source_is_reduced=True,
                                direct=direct, reference_spacing=spec.spacing)
     return torch.stack([upsample(j[c], cspec, spec) for c in range(3)], 0), info
+
+
+def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> tuple[torch.Tensor, dict]:
+    """All orders of sky light from the discrete-ordinates solve (``forward.ordinates``): the sky's
+    radiance enters at the grid's faces in every direction of the quadrature (its K directions are
+    the sky elements), no beam. Returns (3, M, nx, ny, nz) source-function coefficients of the
+    scaled problem (integrate with sigma') and info."""
+    from forward.ordinates import ordinates_source
+    from forward.sky_light import as_radiance_function
+
+    dt = torch.float64
+    sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)
+    radiance = as_radiance_function(sky)
+
+    def boundary(directions):  # (K, 3) towards the sky -> (K, 3) RGB radiance
+        return radiance(directions.to(extinction.dtype)).to(dt)
+
+    coeff, info = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
+                                   None, None, n=settings.ordinates_n, boundary_radiance=boundary,
+                                   tol=settings.ordinates_tol)
+    return torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(3)], 0), info

@@ -249,7 +249,17 @@ def render(
     # and interpolated per pixel. sum_s w_s sum_l t_l I_l = sum_l I_l (sum_s w_s t_l), so the march
     # composites the K transmittances and the intensities are applied per ray.
     sky_intensity = None
-    if settings.sky_elements > 0:
+    if settings.sky_elements > 0 and settings.multiple_scattering == "discrete_ordinates":
+        # the sky is the ordinates solve's boundary source: all its orders from one solve
+        # (forward.orders.sky_ordinates_source); no sky elements
+        from forward.orders import sky_ordinates_source
+
+        sky_do, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings)  # (3, M, ...)
+        info["sky_ordinates"] = sky_do_info
+        channels.extend(list(sky_do.flatten(0, 1)))
+        names.extend(["sky_ordinates"] * (sky_do.shape[0] * sky_do.shape[1]))
+        lap("sky_light")
+    elif settings.sky_elements > 0:
         from forward.sky_light import sky_light_terms
 
         node_dirs, node_weights = _view_grid(camera, settings.sky_view_grid, dtype)
@@ -336,6 +346,19 @@ def render(
         factor = info.pop("_ordinates_factor_tensor")
         rad_do, _, _ = composite(samples, factor * dtau, j_do[:, None] * irradiance)
         scaled_parts["sun_ordinates"] = rad_do
+    if "sky_ordinates" in names:
+        from forward.ordinates import evaluate_harmonics
+        from forward.ordinates import scaled_extinction_factor
+
+        idx = [k for k, m in enumerate(names) if m == "sky_ordinates"]
+        coeff = values[:, idx].reshape(values.shape[0], 3, -1)
+        j_sky = torch.stack([evaluate_harmonics(coeff[:, c], -ray_dir) for c in range(3)], -1).clamp_min(0.0)
+        sky_factor = scaled_extinction_factor(medium, medium.albedo, settings.ordinates_n).to(dtype)
+        rad_sky, t_scaled, _ = composite(samples, sky_factor * dtau, j_sky)
+        scaled_parts["sky_ordinates"] = rad_sky
+        # delta-M keeps the forward-peak-scattered sky light in the transmitted beam: the sky behind
+        # the cloud is seen through T' = exp(-sigma' s), of which the background term has T
+        scaled_parts["sky_forward_peak"] = _sky_radiance(sky, directions) * (t_scaled - transmittance)[:, None]
     lap("ray_march")
 
     R = origins.shape[0]

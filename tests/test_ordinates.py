@@ -125,3 +125,35 @@ def test_render_with_discrete_ordinates_gradcheck():
               torch.tensor([0.4, -0.5, 0.77], dtype=D, requires_grad=True))
     assert float(fn(*inputs).abs().max()) > 0
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+
+
+def test_conservative_cloud_vanishes_in_a_uniform_sky():
+    """Radiative equilibrium: a non-absorbing cloud (albedo 1) inside a uniform radiance field leaves
+    the field unchanged, so under a uniform sky with no sun it must be invisible. With the sky as the
+    ordinates solve's boundary source (all orders, the delta-M forward peak in the transmitted
+    beam) the image is the sky to 0.05 %; first-order sky light from 26 elements plus the diffusion
+    leaves the cloud visible (measured: -41 % in the mean here)."""
+    from forward.camera import PinholeCamera
+    from forward.grid import DensityGrid
+    from forward.lights import ConstantSky, Sun
+    from forward.metaballs import grid_spec_for_metaballs, voxelize_metaballs
+    from forward.render import RenderSettings, render
+
+    c = torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.1, 0.15], [-0.25, -0.1, 0.2]], dtype=D)
+    r = torch.tensor([0.4, 0.3, 0.25], dtype=D)
+    d = torch.tensor([1.0, 0.8, 0.6], dtype=D)
+    spec = grid_spec_for_metaballs(c, r, 16)
+    grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+    cam = PinholeCamera(torch.tensor([0.6, -2.5, 0.6], dtype=D), torch.tensor([0.0, 0.0, 0.05], dtype=D),
+                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 12, 9)
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D))
+    sun = Sun(torch.tensor([0.0, 0.0, 1.0], dtype=D), torch.zeros(3, dtype=D))
+    med = Medium(torch.tensor(20.0, dtype=D), 1.0, 0.85, "henyey_greenstein", 0.0)
+    res = render(grid, med, sun, sky, cam, RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4,
+                                                          sky_elements=26, ordinates_tol=1e-6))
+    cloud = res.alpha > 0.3
+    assert bool(cloud.any()) and float(res.alpha.max()) > 0.99
+    rel = (res.radiance / sky.radiance - 1)[cloud]
+    assert float(rel.abs().max()) < 1e-3
+    old = render(grid, med, sun, sky, cam, RenderSettings(multiple_scattering="diffusion", sky_elements=26))
+    assert float((old.radiance / sky.radiance - 1)[cloud].mean()) < -0.1  # the check can tell
