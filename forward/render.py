@@ -45,6 +45,12 @@ class RenderSettings:
         ray for every pixel, as the paper does (measured: the cumulus's edges 15-17 % too dark at
         fov 30, docs/sky.md).
     max_orders / pattern options are read by ``forward.orders``.
+    first_order: "exact" (default; forward/first_order.py: exact in optically thick voxels) or
+        "midpoint" (the plain march, faster, 10-85 % low at sigma h 0.5-4 per voxel).
+    sun_near_voxels: first_order = exact: voxel edges of each sun path integrated exactly.
+    ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates" (experimental,
+        forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
+        GMRES tolerance; with sky_elements > 0 the sky goes through the same solve.
     """
 
     step_voxels: float = 0.5
