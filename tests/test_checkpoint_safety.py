@@ -18,6 +18,7 @@ class _Payload:
         return (open, (self.marker, "w"))
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_crafted_checkpoint_runs_nothing(tmp_path):
     marker = tmp_path / "pwned"
     path = tmp_path / "checkpoint.pt"

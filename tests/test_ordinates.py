@@ -123,7 +123,7 @@ def test_render_with_discrete_ordinates_gradcheck():
     inputs = (c.clone().requires_grad_(), torch.tensor(6.0, dtype=D, requires_grad=True),
               torch.tensor(0.95, dtype=D, requires_grad=True), torch.tensor(0.6, dtype=D, requires_grad=True),
               torch.tensor([0.4, -0.5, 0.77], dtype=D, requires_grad=True))
-    assert float(fn(*inputs).abs().max()) > 0
+    assert float(fn(*inputs).detach().abs().max()) > 0
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
 
 
