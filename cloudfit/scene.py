@@ -51,14 +51,14 @@ class SunSection:
     elevation_deg: float | None = spec("float", None, min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
     azimuth_deg: float | None = spec("float", None, unit="deg", doc="counter-clockwise from +x towards +y")
     direction: list | None = spec("vec3", None, doc="unit vector towards the sun (instead of elevation/azimuth)")
-    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, unit="radiance x sr", doc="RGB irradiance normal to the beam at the cloud (atmosphere off)")
+    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, max=1e30, unit="radiance x sr", doc="RGB irradiance normal to the beam at the cloud (atmosphere off)")
 
 
 @dataclass
 class SkySection:
     model: str = spec("str", "constant", choices=("constant", "atmosphere"), doc="constant radiance, or the Rayleigh+Mie atmosphere")
-    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, unit="radiance", doc="constant sky radiance (model = constant)")
-    ground_radiance: list | None = spec("rgb", None, min=0.0, unit="radiance", doc="radiance from below the horizon (model = constant); default = radiance")
+    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, max=1e30, unit="radiance", doc="constant sky radiance (model = constant)")
+    ground_radiance: list | None = spec("rgb", None, min=0.0, max=1e30, unit="radiance", doc="radiance from below the horizon (model = constant); default = radiance")
     altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc="altitude of the scene's z = 0 above sea level (model = atmosphere)")
     ground_albedo: float = spec("float", 0.1, min=0.0, max=1.0, doc="Lambertian ground albedo, grey (model = atmosphere)")
     sun_scale: float = spec("float", 1.0, min=0.0, doc="multiplies the atmosphere's sun and sky (model = atmosphere)")
@@ -97,7 +97,7 @@ class RenderSection:
 
 @dataclass
 class OutputSection:
-    exposure: float | None = spec("float", None, unit="stops", doc="PNG preview exposure; default: automatic")
+    exposure: float | None = spec("float", None, min=-60.0, max=60.0, unit="stops", doc="PNG preview exposure; default: automatic")
     aovs: bool = spec("bool", True, doc="write alpha, depth and per-component layers into the EXR")
 
 

@@ -135,3 +135,12 @@ def test_mask_of_another_shape_is_refused(tmp_path):
     Image.fromarray(np.full((40, 40), 255, np.uint8)).save(tmp_path / "m2.png")  # same aspect: resampled
     cloud, ignore = read_mask_file(tmp_path / "m2.png", (20, 20))
     assert cloud.shape == (20, 20) and cloud.all()
+
+
+@pytest.mark.parametrize("override, key", [("output.exposure=1e6", "output.exposure"),
+                                           ("sky.radiance=[1e39, 0.0, 0.0]", "sky.radiance")])
+def test_values_that_overflow_are_refused_before_rendering(tmp_path, capsys, override, key):
+    out = tmp_path / "a.exr"
+    code, err, _ = _run(capsys, "render", "--preset", "cumulus", "-o", str(out), "--set", override)
+    assert code == 2 and len(err) == 1 and key.split(".")[1] in err[0], err
+    assert not out.exists()
