@@ -254,3 +254,13 @@ def test_albedo_bound():
         assert 0.9 <= a < 1.0 + 1e-12
     with pytest.raises(CloudfitInputError, match="albedo_min"):
         fit(target, quick(albedo_init=0.85, albedo_min=0.9), progress=False)
+
+
+def test_default_time_limit_and_zero_means_none():
+    """A fit stops by default after 15 minutes (one ran 16 minutes with no limit); 0 switches it off."""
+    from cloudfit.fit.options import FitOptions
+
+    assert FitOptions().time_limit_s == 900.0
+    assert FitOptions(time_limit_s=0).validate().time_limit_s == 0
+    with pytest.raises(CloudfitInputError):
+        FitOptions(time_limit_s=-1).validate()

@@ -418,7 +418,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     last_u = None
     params = None
     stop = False
-    time_limit = options.time_limit_s
+    time_limit = options.time_limit_s or None  # 0 = no limit
 
     def elapsed():
         return elapsed_before + time.perf_counter() - t0

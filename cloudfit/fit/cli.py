@@ -29,7 +29,7 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--free", help="comma-separated free groups, e.g. centres,radii,densities,g,albedo")
     p.add_argument("--loss", help="loss terms, e.g. 'l2' or 'l2=1,ssim=0.1'")
     p.add_argument("--iters", help="iterations per stage, coarse to fine, e.g. 40,40,120")
-    p.add_argument("--time-limit", type=float, help="stop after this many seconds")
+    p.add_argument("--time-limit", type=float, help="stop after this many seconds (default 900; 0 = no limit)")
     p.add_argument("--options", help="TOML file of fit options (see docs/fitting.md)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a fit option (repeatable)")
     p.add_argument("--resume", action="store_true", help="continue from OUTDIR/checkpoint.pt")

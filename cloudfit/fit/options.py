@@ -59,7 +59,7 @@ class FitOptions:
     grow_residual: float = field(default=0.15, metadata=_meta("also grow where the local |luminance error| exceeds this x the median cloud luminance (0 = off)", min=0.0))
     reg_weight: float = field(default=1e-9, metadata=_meta("ridge weight on the unconstrained vector's change", min=0.0))
     checkpoint_every: int = field(default=10, metadata=_meta("checkpoint every this many iterations (0 = only at stage ends)", min=0))
-    time_limit_s: float | None = field(default=None, metadata=_meta("stop (status 'time limit') after this many seconds", min=0.0, min_exclusive=True))
+    time_limit_s: float = field(default=900.0, metadata=_meta("stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)", min=0.0))
     divergence_factor: float = field(default=1e3, metadata=_meta("'diverged' when the loss exceeds this times the stage's initial loss", min=1.0))
     poor_fit_rmse: float = field(default=0.5, metadata=_meta("end with status 'poor_fit' when the cloud pixels' relative RMSE stays above this (0 = off)", min=0.0))
     uncertainty: bool = field(default=True, metadata=_meta("compute J^T J uncertainties at the optimum"))
