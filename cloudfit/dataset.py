@@ -1212,6 +1212,12 @@ def generate(cfg: DatasetConfig, out_dir: str | os.PathLike, workers: int | None
     _probe_scene(cfg)
     root = prepare_output(out_dir, cfg, allow_code_change)
     with _dataset_lock(root):
+        # temporary files of a run killed while writing the manifest or dataset.json are ours: remove
+        for stale in list(root.glob(".manifest.jsonl.*.tmp")) + list(root.glob(".manifest.parquet.*.tmp")) \
+                + list(root.glob(".dataset.json.*.tmp")):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+            log(f"{root}: removed {stale.name}, left by an interrupted write")
         done = scan_samples(root, n, repair=True, log=log)
         todo = [i for i in range(n) if i not in done]
         if todo:  # the manifest exists only while the dataset is complete
@@ -1357,6 +1363,9 @@ def verify(out_dir: str | os.PathLike, rerender: int = 0, rerender_seed: int | N
         problems.append(f"samples/: {len(extra)} entries not in the manifest: {extra[:5]}")
     if (root / ".tmp").exists() and any((root / ".tmp").iterdir()):
         problems.append(".tmp/ holds unfinished samples (a run is in progress or was killed)")
+    stale = sorted(p.name for p in root.glob(".*.tmp") if p.is_file())
+    if stale:
+        problems.append(f"interrupted writes left {stale[:5]} (a rerun of generate removes them)")
     nfiles = 0
     for r in rows:
         d = root / r["path"]

@@ -536,3 +536,21 @@ def test_atmosphere_sky_sample_and_example_config():
     assert s.labels["sky_model"] == "atmosphere" and "air_inscatter" in s.labels["components"]
     scene = tomllib.loads(s.files["scene.toml"].decode())
     assert scene["sky"]["model"] == "atmosphere"
+
+
+def test_interrupted_manifest_writes_are_reported_and_cleaned(tmp_path, reference):
+    """generate killed while writing manifest.jsonl / dataset.json leaves .*.tmp files: verify names
+    them, a rerun removes them (they are the dataset's own) and verify passes again."""
+    import shutil
+
+    _, ref = reference
+    out = tmp_path / "ds"
+    shutil.copytree(ref, out)
+    (out / ".manifest.jsonl.abc123.tmp").write_text("half a manifest")
+    (out / ".dataset.json.def456.tmp").write_text("{")
+    rep = D.verify(out)
+    assert not rep.ok and any("interrupted writes" in p for p in rep.problems), rep.problems
+    logs = []
+    assert D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=logs.append).rendered == 0
+    assert not list(out.glob(".*.tmp")) and any("interrupted write" in line for line in logs)
+    assert D.verify(out).ok

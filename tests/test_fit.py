@@ -264,3 +264,14 @@ def test_default_time_limit_and_zero_means_none():
     assert FitOptions(time_limit_s=0).validate().time_limit_s == 0
     with pytest.raises(CloudfitInputError):
         FitOptions(time_limit_s=-1).validate()
+
+
+def test_fit_removes_temporary_checkpoints_of_a_killed_fit(tmp_path):
+    """A fit killed while writing its checkpoint leaves .checkpoint.pt.*.pt: the next fit into the same
+    directory removes them (they are the fit's own)."""
+    run = tmp_path / "run"
+    run.mkdir()
+    stale = run / ".checkpoint.pt.x7k2.pt"
+    stale.write_bytes(b"partial")
+    fit(tiny_target(), quick(iters=[2, 2]), outdir=run, progress=False)
+    assert not stale.exists()

@@ -19,6 +19,8 @@ JAX is imported only when an optimistix solver is used.
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 import sys
 import time
@@ -386,6 +388,10 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     elapsed_before = 0.0
     start_stage, start_iter = 0, 0
     ck = None
+    if outdir is not None and outdir.is_dir():  # temporary checkpoints of a fit killed mid-write are ours
+        for stale in outdir.glob(f".{CHECKPOINT_NAME}.*"):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
     info: dict = dict(target=target.info, free=list(free))
     if resume and ckpt_path is not None and ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path, fp)
