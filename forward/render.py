@@ -149,17 +149,18 @@ def _view_grid(camera: PinholeCamera, n: int, dtype) -> tuple[torch.Tensor, torc
     """(node directions (V, 3), per-pixel bilinear weights (H*W, V)) for an n x n grid of view
     directions at pixel centres spanning the image (corners included); n = 1: the central ray."""
     H, W = camera.height, camera.width
+    device = camera.position.device  # the weights live where the camera's rays do (CUDA too)
     if n == 1 or H < 2 or W < 2:
         view = camera.look_at - camera.position
-        return (view / view.norm()).to(dtype)[None], torch.ones(H * W, 1, dtype=dtype)
+        return (view / view.norm()).to(dtype)[None], torch.ones(H * W, 1, dtype=dtype, device=device)
     _, d = camera.generate_rays()
-    ix = torch.round(torch.linspace(0, W - 1, n)).long()
-    iy = torch.round(torch.linspace(0, H - 1, n)).long()
+    ix = torch.round(torch.linspace(0, W - 1, n)).long().to(d.device)
+    iy = torch.round(torch.linspace(0, H - 1, n)).long().to(d.device)
     nodes = d[iy][:, ix].reshape(-1, 3).to(dtype)  # (n * n, 3), row-major over (y, x)
 
     def axis_weights(count: int, idx: torch.Tensor) -> torch.Tensor:  # (count, n) hat functions
-        pos = torch.arange(count, dtype=dtype)
-        w = torch.zeros(count, n, dtype=dtype)
+        pos = torch.arange(count, dtype=dtype, device=device)
+        w = torch.zeros(count, n, dtype=dtype, device=device)
         for j in range(n - 1):
             a, b = float(idx[j]), float(idx[j + 1])
             inside = (pos >= a) & (pos <= b) if j == n - 2 else (pos >= a) & (pos < b)
