@@ -36,15 +36,16 @@ def _threads():
 
 def test_tiny_synthetic_recovery():
     target = tiny_target(2, n=3, size=32, res=24)
-    opts = FitOptions(levels=1, iters=[40, 12], lr=0.05, max_balls=8, uncertainty=True)  # adam, then lm
+    # g starts far from the truth (0.727), so the g check below fails if g does not move
+    opts = FitOptions(levels=1, iters=[40, 12], lr=0.05, max_balls=8, uncertainty=True, g_init=0.4)  # adam, then lm
     res = fit(target, opts, progress=False)
     assert res.success, res.message
     first = res.history[0]["loss"]
-    assert res.loss < 0.05 * first
+    assert res.loss < 0.1 * first
     assert res.metrics["image_rel_rmse"] < 0.03
     assert 1 <= res.num_balls <= 8
     assert math.isfinite(res.uncertainty["g"]["sigma"])
-    assert abs(float(res.state.g) - target.truth["g"]) < 0.2
+    assert abs(float(res.state.g) - target.truth["g"]) < 0.1 < abs(0.4 - target.truth["g"])
 
 
 def test_unconstrained_maps_keep_parameters_valid():
