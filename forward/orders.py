@@ -82,7 +82,9 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
     source, C = 4; ``sources_at_samples`` subtracts the pattern's orders from it) or "sun_diffusion"
     (diffusion alone, C = 4); and an info dict saying what was done."""
     method = settings.multiple_scattering
-    known = ("reference_pattern", "reference_pattern+diffusion", "diffusion", "discrete_ordinates", "auto")
+    from forward.render import MULTIPLE_SCATTERING_METHODS
+
+    known = tuple(m for m in MULTIPLE_SCATTERING_METHODS if m != "none")
     if method not in known:
         raise ValueError(f"render.multiple_scattering must be one of {known} here, got {method!r}")
     info: dict[str, object] = {"multiple_scattering": method}
@@ -131,18 +133,16 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         use_diffusion = share > 0.05 or optical_size > 5.0
         info["chosen"] = "reference_pattern+diffusion" if use_diffusion else "reference_pattern"
     if method == "discrete_ordinates":
-        from forward.ordinates import ordinates_source, scaled_extinction_factor
+        from forward.ordinates import delta_m_scaling, ordinates_source
 
         n = settings.ordinates_n
         dt = torch.float64
-        factor = scaled_extinction_factor(medium, medium.albedo, n).to(tau_sun.dtype)
+        factor = delta_m_scaling(medium, medium.albedo, n).factor.to(tau_sun.dtype)
         scaled_t = downsample_seen_by_scatterers(torch.exp(-factor * tau_sun.clamp_min(0.0)), extinction, spec,
                                                  settings.ms_downsample)
         coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                         scaled_t.to(dt), sun_direction.to(dt), n=n, tol=settings.ordinates_tol)
         info["ordinates"] = oinfo
-        info["ordinates_extinction_factor"] = float(factor.detach())
-        info["_ordinates_factor_tensor"] = factor  # sigma' / sigma, differentiable (albedo, g)
         parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)

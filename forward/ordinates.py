@@ -34,6 +34,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -126,6 +127,26 @@ def delta_m(chi: torch.Tensor, l_max: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Delta-M truncation at degree l_max: (f, chi'_0..l_max) with f = chi_{l_max + 1}."""
     f = chi[l_max + 1]
     return f, (chi[: l_max + 1] - f) / (1 - f)
+
+
+class DeltaM(NamedTuple):
+    """Delta-M scaling at angular resolution n: ``factor`` = sigma' / sigma = 1 - albedo f,
+    ``albedo`` = albedo' = (1 - f) albedo / (1 - albedo f), ``chi`` = chi'_0..n-1, ``f`` = chi_n."""
+
+    factor: torch.Tensor
+    albedo: torch.Tensor
+    chi: torch.Tensor
+    f: torch.Tensor
+
+
+def delta_m_scaling(medium, albedo, n: int, dtype=torch.float64, device=None) -> DeltaM:
+    """The medium's delta-M scaling for spherical harmonics to degree n - 1 (differentiable in g and
+    albedo). The solve and the camera march take it from here, so they cannot disagree."""
+    chi = phase_moments(medium, n).to(dtype=dtype, device=device)
+    f, chi_s = delta_m(chi, n - 1)
+    albedo = torch.as_tensor(albedo, dtype=dtype, device=device)
+    factor = 1 - albedo * f
+    return DeltaM(factor, (1 - f) * albedo / factor, chi_s, f)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -285,7 +306,8 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
             for j in range(k + 1):
                 H[j, k] = float(torch.dot(w, V[j]))
                 w = w - H[j, k].to(w.dtype) * V[j]
-            H[k + 1, k] = float(w.norm())
+            w_norm = float(w.norm())
+            H[k + 1, k] = w_norm
             for j in range(k):  # apply the previous rotations
                 t = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
                 H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
@@ -299,11 +321,9 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
             total += 1
             k_used = k + 1
             rel = abs(float(g[k + 1])) / bnorm
-            if rel <= tol or float(torch.as_tensor(H[k, k]).abs()) == 0.0:
+            if rel <= tol or w_norm == 0.0:  # converged, or the Krylov space is exhausted (exact)
                 break
-            if float(H.new_tensor(0.0) + (w.norm())) == 0.0:
-                break
-            V.append(w / float(w.norm()))
+            V.append(w / w_norm)
         y = torch.linalg.solve_triangular(H[:k_used, :k_used], g[:k_used, None], upper=True)[:, 0]
         for j in range(k_used):
             x = x + y[j].to(x.dtype) * V[j]
@@ -324,7 +344,6 @@ class _ImplicitSolve(torch.autograd.Function):
         with torch.no_grad():
             x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **options)
         ctx.T, ctx.options, ctx.shape = T, options, shape
-        ctx.info = info
         ctx.save_for_backward(x.reshape(shape), *params)
         options.setdefault("_info", []).append(info)
         return x.reshape(shape)
@@ -369,7 +388,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     """Orders >= 2 (sun: the beam's scattering of order >= 2; sky: all orders of the radiance entering
     at the faces) as source-function coefficients (C, M, nx, ny, nz), M = n^2: evaluate towards a
     direction v with ``evaluate_harmonics``; integrate along a camera ray with sigma' =
-    ``scaled_extinction_factor`` x sigma.
+    ``delta_m_scaling(...).factor`` x sigma.
 
     Args:
         sigma: (nx, ny, nz) extinction (km^-1) on the (coarse) grid; spacing: its voxel edges (km).
@@ -398,12 +417,9 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
                  "lower render.ordinates_n or raise render.ms_downsample")
     dirs, w = quadrature(n, dtype=dtype, device=device)
     Y = real_spherical_harmonics(L, dirs)
-    chi = phase_moments(medium, L + 1).to(dtype=dtype, device=device)
-    f, chi_s = delta_m(chi, L)
-    albedo = torch.as_tensor(albedo, dtype=dtype, device=device)
-    factor = 1 - albedo * f
-    sigma_s = factor * sigma
-    albedo_s = (1 - f) * albedo / factor
+    dm = delta_m_scaling(medium, albedo, n, dtype, device)
+    f, chi_s, albedo_s = dm.f, dm.chi, dm.albedo
+    sigma_s = dm.factor * sigma
     degrees = torch.tensor(degree_of_each_harmonic(L), device=device)
     a_m = albedo_s * chi_s[degrees]  # (M,)
     geo = SweepGeometry(sigma_s, spacing, dirs)
@@ -419,9 +435,6 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (C, K): light travelling along dirs
     b = sweep(geo, Y, w, None, beam, beam_phase, bc)  # moments of the first-order (scaled) radiance
 
-    def T(phi, a_m_, sigma_s_):
-        return sweep(geo, Y, w, a_m_[None, :, None, None, None] * phi, None, None, None)
-
     # the sweep geometry depends on sigma_s: give the adjoint its dependence through a wrapper that
     # rebuilds the geometry when gradients are needed
     def T_params(phi, a_m_, sigma_s_):
@@ -433,13 +446,6 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
                 seconds=time.perf_counter() - t0)
     return coeff, info
-
-
-def scaled_extinction_factor(medium, albedo, n: int, dtype=torch.float64) -> torch.Tensor:
-    """sigma' / sigma = 1 - albedo f of the delta-M scaling at angular resolution n."""
-    chi = phase_moments(medium, n).to(dtype)
-    f = chi[n]
-    return 1 - torch.as_tensor(albedo, dtype=dtype) * f
 
 
 def evaluate_harmonics(coeff: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

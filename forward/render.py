@@ -343,29 +343,29 @@ def render(
     source = torch.cat(sources, 1)  # (S, 3 * n_components [+ K])
     radiance_parts, transmittance, weight = composite(samples, dtau, source)
     scaled_parts = {}
-    if "sun_ordinates" in names:
-        # the discrete-ordinates orders >= 2 belong to the delta-M scaled medium: integrated with
-        # sigma' = factor x sigma (forward/ordinates.py)
-        from forward.ordinates import evaluate_harmonics
+    t_background = transmittance
+    do_names = [n for n in ("sun_ordinates", "sky_ordinates") if n in names]
+    if do_names:
+        # the discrete-ordinates orders belong to the delta-M scaled medium: composited with
+        # sigma' = factor x sigma (forward/ordinates.py), sun and sky in one pass
+        from forward.ordinates import delta_m_scaling, evaluate_harmonics
 
-        idx = [k for k, m in enumerate(names) if m == "sun_ordinates"]
-        j_do = evaluate_harmonics(values[:, idx], -ray_dir).clamp_min(0.0)  # light travelling to the eye
-        factor = info.pop("_ordinates_factor_tensor")
-        rad_do, _, _ = composite(samples, factor * dtau, j_do[:, None] * irradiance)
-        scaled_parts["sun_ordinates"] = rad_do
-    if "sky_ordinates" in names:
-        from forward.ordinates import evaluate_harmonics
-        from forward.ordinates import scaled_extinction_factor
-
-        idx = [k for k, m in enumerate(names) if m == "sky_ordinates"]
-        coeff = values[:, idx].reshape(values.shape[0], 3, -1)
-        j_sky = torch.stack([evaluate_harmonics(coeff[:, c], -ray_dir) for c in range(3)], -1).clamp_min(0.0)
-        sky_factor = scaled_extinction_factor(medium, medium.albedo, settings.ordinates_n).to(dtype)
-        rad_sky, t_scaled, _ = composite(samples, sky_factor * dtau, j_sky)
-        scaled_parts["sky_ordinates"] = rad_sky
-        # delta-M keeps the forward-peak-scattered sky light in the transmitted beam: the sky behind
-        # the cloud is seen through T' = exp(-sigma' s), of which the background term has T
-        scaled_parts["sky_forward_peak"] = _sky_radiance(sky, directions) * (t_scaled - transmittance)[:, None]
+        factor = delta_m_scaling(medium, medium.albedo, settings.ordinates_n).factor.to(dtype)
+        do_sources = []
+        for name in do_names:
+            idx = [k for k, m in enumerate(names) if m == name]
+            coeff = values[:, idx].reshape(values.shape[0], len(idx) // settings.ordinates_n**2, -1)  # (S, C, M)
+            j = torch.stack([evaluate_harmonics(coeff[:, c], -ray_dir) for c in range(coeff.shape[1])], -1)
+            j = j.clamp_min(0.0)  # -ray_dir: the light travelling to the eye
+            do_sources.append(j * irradiance if name == "sun_ordinates" else j)
+        rad_do, t_scaled, _ = composite(samples, factor * dtau, torch.cat(do_sources, 1))
+        for i, name in enumerate(do_names):
+            scaled_parts[name] = rad_do[:, 3 * i : 3 * i + 3]
+        if "sky_ordinates" in names:
+            # delta-M keeps the forward-peak-scattered sky light in the transmitted beam: the sky
+            # behind the cloud is seen through T' = exp(-sigma' s) (reported as "sky_forward_peak",
+            # the part of the background beyond T)
+            t_background = t_scaled
     lap("ray_march")
 
     R = origins.shape[0]
@@ -383,17 +383,20 @@ def render(
                         torch.zeros_like(alpha))
     background = _sky_radiance(sky, directions).reshape(H, W, 3)
     T_img = transmittance.reshape(H, W)
+    T_bg = t_background.reshape(H, W)  # T, or the delta-M T' where the sky's forward peak is kept in it
     depth_img = depth.reshape(H, W)
     if settings.aerial_perspective and hasattr(sky, "aerial_perspective"):
         # eq. 3: cloud light dimmed by the air in front of it plus the air's own in-scatter; the sky
         # behind the cloud is what the eye sees of the sky, so background pixels are the sky itself.
         air_t, air_in = _aerial_perspective(sky, origins.reshape(H, W, 3), directions.reshape(H, W, 3), depth_img,
                                             1.0 - T_img)
-        image = background * T_img[..., None] + (1.0 - T_img[..., None]) * air_in + air_t * scattered
+        image = background * T_bg[..., None] + (1.0 - T_bg[..., None]) * air_in + air_t * scattered
         components = {k: air_t * v for k, v in components.items()}
-        components["air_inscatter"] = (1.0 - T_img[..., None]) * air_in
+        components["air_inscatter"] = (1.0 - T_bg[..., None]) * air_in
     else:
-        image = scattered + background * T_img[..., None]
+        image = scattered + background * T_bg[..., None]
     components["background"] = background * T_img[..., None]
+    if t_background is not transmittance:
+        components["sky_forward_peak"] = background * (T_bg - T_img)[..., None]
     lap("composite")
     return RenderResult(image, T_img, depth_img, components, timings, info)
