@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 
 from forward.grid import GridSpec, sample_grid
+from forward.raymarch import optical_depth_before
 
 RELATIVE_TAU = 12.0
 THICK = 0.05
@@ -174,13 +175,6 @@ def segment_sun_factor(dtau: torch.Tensor, tau_start: torch.Tensor, tau_end: tor
     return lit / one_minus_exp_over(dtau)
 
 
-def _tau_before(samples, dtau: torch.Tensor) -> torch.Tensor:
-    """Camera optical depth from each ray's start to each segment's start, (S,)."""
-    R, M = samples.num_rays, max(samples.max_slots, 1)
-    dense = dtau.new_zeros(R, M).index_put((samples.ray_index, samples.slot), dtau)
-    return (torch.cumsum(dense, 1) - dense)[samples.ray_index, samples.slot]
-
-
 def exact_single_scattering(samples, origins: torch.Tensor, directions: torch.Tensor, extinction: torch.Tensor,
                             tau_grid: torch.Tensor, spec: GridSpec, sun_dir: torch.Tensor, sigma_mid: torch.Tensor,
                             near_voxels: float = 8.0) -> tuple[torch.Tensor, torch.Tensor, dict]:
@@ -219,7 +213,7 @@ def exact_single_scattering(samples, origins: torch.Tensor, directions: torch.Te
         n_b = S + int(first_of_ray.sum())
         # refine the optical thickness of visible, thick segments
         thick_mid = sample_grid(thick_grid, spec, samples.points)
-        tb0 = _tau_before(samples, dtau.detach())
+        tb0 = optical_depth_before(samples, dtau.detach())[0]
         # how much a segment can matter relative to the ray's brightest one: camera + sun optical depth
         total = tb0 + sample_grid(tau_grid.detach(), spec, samples.points.detach(), padding="border").clamp_min(0.0)
         best = torch.full((samples.num_rays,), float("inf"), dtype=dt, device=dev)
@@ -243,7 +237,7 @@ def exact_single_scattering(samples, origins: torch.Tensor, directions: torch.Te
     # outermost centres' (zero padding would ramp it to 0 there)
     tau_b = sample_grid(tau_grid, spec, b_points, padding="border").clamp_min(0.0)
     with torch.no_grad():
-        tb = _tau_before(samples, dtau.detach())
+        tb = optical_depth_before(samples, dtau.detach())[0]
         cam_b = torch.empty(n_b, dtype=dt, device=dev)
         cam_b[start_idx] = tb
         cam_b[end_idx[last]] = (tb + dtau.detach())[last]

@@ -75,6 +75,15 @@ def ray_samples(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.T
     return RaySamples(ray_index, slot, t_mid, seg, points, num_rays, max_slots)
 
 
+def optical_depth_before(samples: RaySamples, optical_thickness: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per segment (S,) the optical depth from its ray's start to the segment's start, and per ray
+    (R,) the total optical depth, for segment optical thicknesses (S,)."""
+    R, M = samples.num_rays, max(samples.max_slots, 1)
+    dense = optical_thickness.new_zeros(R, M).index_put((samples.ray_index, samples.slot), optical_thickness)
+    before = torch.cumsum(dense, 1) - dense
+    return before[samples.ray_index, samples.slot], dense.sum(1)
+
+
 def composite(samples: RaySamples, optical_thickness: torch.Tensor, source: torch.Tensor):
     """Front-to-back compositing of segments.
 
@@ -86,12 +95,8 @@ def composite(samples: RaySamples, optical_thickness: torch.Tensor, source: torc
         radiance (R, C) = sum T_before (1 - exp(-dtau)) J, transmittance (R,), and the per-segment
         weights T_before (1 - exp(-dtau)) (S,) for AOVs such as depth.
     """
-    R, M = samples.num_rays, max(samples.max_slots, 1)
-    dense = optical_thickness.new_zeros(R, M)
-    dense = dense.index_put((samples.ray_index, samples.slot), optical_thickness)
-    before = torch.cumsum(dense, 1) - dense  # optical depth from the ray start to each segment start
-    tau_before = before[samples.ray_index, samples.slot]
+    tau_before, tau_total = optical_depth_before(samples, optical_thickness)
     weight = torch.exp(-tau_before) * (-torch.expm1(-optical_thickness))
-    radiance = source.new_zeros(R, source.shape[1]).index_add(0, samples.ray_index, weight[:, None] * source)
-    transmittance = torch.exp(-dense.sum(1))
+    radiance = source.new_zeros(samples.num_rays, source.shape[1]).index_add(0, samples.ray_index, weight[:, None] * source)
+    transmittance = torch.exp(-tau_total)
     return radiance, transmittance, weight
