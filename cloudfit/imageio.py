@@ -159,12 +159,14 @@ def read_image_linear(path: str | os.PathLike, min_size: int | None = None) -> n
 
     ``min_size``: the caller needs no more than about this many pixels on the longer edge, so a JPEG
     is decoded at the largest DCT reduction (1/2, 1/4, 1/8) that keeps at least ``4 x min_size``
-    (a 48 MP photo never becomes a 48 MP float array) and other formats are reduced by an integer
-    box filter right after decoding. The EXIF orientation is applied. The decoded size is checked
-    against the memory budget (``forward.budget``) before decoding."""
+    (a 48 MP photo never becomes a 48 MP float array). That reduction averages sRGB-encoded values
+    over at most 8 x 8 pixels; the caller's own downsampling (by >= 4) averages in linear light.
+    Other formats are decoded whole (averaging sRGB values would darken high-contrast edges). The
+    EXIF orientation is applied. The decoded size is checked against the memory budget
+    (``forward.budget``) before decoding."""
     from PIL import ImageOps
 
-    from forward.budget import check_memory
+    from forward.budget import MemoryBudgetError, check_memory
 
     p = Path(path)
     if p.suffix.lower() == ".exr":
@@ -181,16 +183,9 @@ def read_image_linear(path: str | os.PathLike, min_size: int | None = None) -> n
             w, h = im.size
             check_memory(float(w) * h * 3 * 8 * 3, f"decoding a {w}x{h} image", "use a smaller image")
             im = ImageOps.exif_transpose(im)
-            rgb = im.convert("RGB")
-            if min_size is not None:
-                factor = max(1, max(rgb.size) // (4 * int(min_size)))
-                if factor > 1:
-                    rgb = rgb.reduce(factor)
-            arr = np.asarray(rgb, dtype=np.float64) / 255.0
-    except CloudfitInputError:
+            arr = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+    except (CloudfitInputError, MemoryBudgetError):
         raise
     except Exception as exc:
-        if type(exc).__name__ == "MemoryBudgetError":
-            raise
         raise CloudfitInputError(f"not a readable image ({exc})", file=str(p)) from None
     return srgb_to_linear(arr).astype(np.float32)

@@ -227,7 +227,13 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
         kind = "render" if cfg is not None else "photo"
     if kind not in ("render", "photo"):
         raise CloudfitInputError("unknown target kind", key="--kind", expected="auto, render or photo", got=kind)
-    info: dict = dict(source_size=[int(img.shape[1]), int(img.shape[0])])
+    source_size = [int(img.shape[1]), int(img.shape[0])]
+    if p.suffix.lower() != ".exr":  # a large JPEG was decoded reduced: report the file's own size
+        from PIL import Image
+
+        with Image.open(p) as im:
+            source_size = [int(im.size[0]), int(im.size[1])]
+    info: dict = dict(source_size=source_size)
     if kind == "render":
         if cfg is None:
             raise CloudfitInputError("a render target needs its scene", key="--scene",
