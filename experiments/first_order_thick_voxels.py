@@ -23,12 +23,14 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from forward.camera import PinholeCamera  # noqa: E402
 from forward.grid import DensityGrid, GridSpec  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.phase import phase_function  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
+from test_render_slab import analytic  # noqa: E402  (the analytic plane-parallel single scattering)
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "data" / "first_order_thick_voxels.csv"
 
@@ -40,14 +42,6 @@ def slab(nz: int, voxels: str, half: float) -> DensityGrid:
     v = torch.zeros(spec.shape, dtype=torch.float64)
     v[:, :, 1 : 1 + nz] = 1.0
     return DensityGrid(v, spec)
-
-
-def analytic(tau, omega, p, mu0, mu, reflect):
-    if reflect:
-        return omega * p * mu0 / (mu0 + mu) * (1 - torch.exp(-tau * (1 / mu0 + 1 / mu)))
-    same = (mu - mu0).abs() < 1e-9
-    diff = omega * p * mu0 / torch.where(same, torch.ones_like(mu), mu0 - mu) * (torch.exp(-tau / mu0) - torch.exp(-tau / mu))
-    return torch.where(same, omega * p * tau / mu0 * torch.exp(-tau / mu0), diff)
 
 
 def case(grid, tau, sun_zenith, view_zenith, reflect, method, step_voxels=0.5):
