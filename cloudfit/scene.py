@@ -22,7 +22,7 @@ from forward.grid import DensityGrid, GridSpec
 from forward.lights import ConstantSky, Medium, Sun, direction_from_angles
 from forward.metaballs import grid_spec_for_metaballs, ray_metaball_hull, voxelize_metaballs
 from forward.phase import PHASE_MODELS
-from forward.render import MULTIPLE_SCATTERING_METHODS, RenderSettings
+from forward.render import FIRST_ORDER_METHODS, MULTIPLE_SCATTERING_METHODS, RenderSettings
 
 
 @dataclass
@@ -89,7 +89,7 @@ class RenderSection:
     aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
     ordinates_n: int = spec("int", 4, min=2, max=16, doc="multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to degree n - 1, delta-M at degree n)")
     ordinates_tol: float = spec("float", 1e-3, min=0.0, max=1.0, min_exclusive=True, doc="discrete_ordinates: relative residual of the GMRES solve")
-    first_order: str = spec("str", "exact", choices=("exact", "midpoint"), doc="single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain midpoint march (faster, 10-80 % low at sigma h 0.5-4)")
+    first_order: str = spec("str", "exact", choices=FIRST_ORDER_METHODS, doc="single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain midpoint march (faster, 11-85 % low at sigma h 0.5-4 per voxel)")
     sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc="first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest")
     dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
     device: str = spec("str", "auto", choices=("auto", "cpu", "cuda"), doc="auto = cuda when present")

@@ -46,7 +46,7 @@ class RenderSettings:
         fov 30, docs/sky.md).
     max_orders / pattern options are read by ``forward.orders``.
     first_order: "exact" (default; forward/first_order.py: exact in optically thick voxels) or
-        "midpoint" (the plain march, faster, 10-85 % low at sigma h 0.5-4 per voxel).
+        "midpoint" (the plain march, faster, 11-85 % low at sigma h 0.5-4 per voxel).
     sun_near_voxels: first_order = exact: voxel edges of each sun path integrated exactly.
     ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates" (experimental,
         forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the

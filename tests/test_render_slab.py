@@ -114,7 +114,8 @@ def _slab_error(grid, medium, tau, sun_zenith, view_zenith, reflect, first_order
 @pytest.mark.parametrize("reflect", [True, False])
 def test_single_scattering_exact_in_optically_thick_voxels(sigma_h, sun_zenith, view_zenith, reflect):
     """First order within 1 % of the analytic slab at sigma h up to 4 per voxel (flat voxels: the sun
-    sweep runs along z; forward/first_order.py). The plain midpoint march is 30-85 % off here."""
+    sweep runs along z; forward/first_order.py). The plain midpoint march is 5-85 % off in these cases
+    (docs/data/first_order_thick_voxels.csv)."""
     grid, medium, tau = thick_slab(16, sigma_h, cubic=False)
     err = _slab_error(grid, medium, tau, sun_zenith, view_zenith, reflect, "exact")
     assert err < 0.01, f"exact first order off by {err:.4f}"
