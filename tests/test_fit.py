@@ -24,7 +24,8 @@ def tiny_target(seed=2, n=3, size=24, res=20):
 
 
 def quick(**kw):
-    base = dict(levels=1, iters=[10, 15], checkpoint_every=4, uncertainty=False, max_balls=8)
+    # model = scene: the tiny targets' own renderer (single scattering), so these test the mechanics
+    base = dict(levels=1, iters=[10, 15], checkpoint_every=4, uncertainty=False, max_balls=8, model="scene")
     base.update(kw)
     return FitOptions(**base)
 
@@ -37,7 +38,8 @@ def _threads():
 def test_tiny_synthetic_recovery():
     target = tiny_target(2, n=3, size=32, res=24)
     # g starts far from the truth (0.727), so the g check below fails if g does not move
-    opts = FitOptions(levels=1, iters=[40, 12], lr=0.05, max_balls=8, uncertainty=True, g_init=0.4)  # adam, then lm
+    opts = FitOptions(levels=1, iters=[40, 12], lr=0.05, max_balls=8, uncertainty=True, g_init=0.4,
+                      model="scene", priors=False, albedo_init=0.95)  # adam, then lm; the target's renderer, no prior
     res = fit(target, opts, progress=False)
     assert res.success, res.message
     first = res.history[0]["loss"]
@@ -144,7 +146,7 @@ def test_cli_render_target_outputs(tmp_path):
     assert main(["render", str(tmp_path / "truth.toml"), "-o", str(tmp_path / "t.exr")]) == 0
     out = tmp_path / "out"
     rc = main(["fit", str(tmp_path / "t.exr"), "--scene", str(tmp_path / "truth.toml"), "-o", str(out),
-               "--iters", "4,6", "--quiet", "--set", "checkpoint_every=3"])
+               "--iters", "4,6", "--quiet", "--set", "checkpoint_every=3", "--set", "model=scene"])
     assert rc == 0
     for name in ("fitted_scene.toml", "fit.exr", "fit.png", "side_by_side.png", "convergence.png", "report.json"):
         assert (out / name).is_file(), name
@@ -220,10 +222,16 @@ def test_photo_render_settings_follow_the_options():
     cloud[5:11, 5:11] = True
     t = Target(image=img, cloud=cloud, weight=np.ones((16, 16), np.float32), kind="photo", path="synthetic.png",
                background=img * ~cloud[..., None], exposure_known=False)
-    model, _, _ = build_model(t, FitOptions(photo_multiple_scattering="diffusion", photo_sky_elements=6))
+    model, _, _ = build_model(t, FitOptions())  # the full model by default
     assert model.settings.multiple_scattering == "diffusion" and model.settings.sky_elements == 6
-    with pytest.raises(Exception, match="photo_multiple_scattering"):
-        FitOptions(photo_multiple_scattering="all")
+    model, _, _ = build_model(t, FitOptions(ms_method="discrete_ordinates", sky_elements=14))
+    assert model.settings.multiple_scattering == "discrete_ordinates" and model.settings.sky_elements == 14
+    model, _, _ = build_model(t, FitOptions(model="single"))
+    assert model.settings.multiple_scattering == "none" and model.settings.sky_elements == 0
+    with pytest.raises(Exception, match="ms_method"):
+        FitOptions(ms_method="all")
+    with pytest.raises(Exception, match="sky_elements"):
+        FitOptions(sky_elements=7)
 
 
 def test_poor_fit_gives_clear_status():

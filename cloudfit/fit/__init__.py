@@ -20,6 +20,7 @@ JAX is imported only when an optimistix solver is used.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import math
 import sys
@@ -32,6 +33,7 @@ import torch
 from cloudfit.fit.options import FitOptions
 from cloudfit.fit.result import FitResult, FitStatus
 from cloudfit.fit.targets import Target, builtin_target, load_target, random_cloud_scene, render_scene_target
+from cloudfit.fit.uncertainty import uncertainties
 
 __all__ = ["fit", "FitOptions", "FitResult", "FitStatus", "Target", "load_target", "builtin_target",
            "random_cloud_scene", "render_scene_target", "build_model", "initial_state", "uncertainties"]
@@ -53,6 +55,23 @@ def photo_camera(target: Target, options: FitOptions):
     t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
     return PinholeCamera(t([0.0, 0.0, 0.0]), t([0.0, D * math.cos(p), D * math.sin(p)]), t([0.0, 0.0, 1.0]),
                          options.photo_fov_deg, target.width, target.height)
+
+
+def fit_render_settings(settings, options: FitOptions, sky):
+    """The render settings of the fit's model: ``options.model`` applied to the scene's settings
+    (full: orders >= 2 by ``ms_method`` and ``sky_elements`` sky elements, none where the sky is
+    black; single: first order only; scene: unchanged)."""
+    from dataclasses import replace
+
+    from forward.lights import ConstantSky
+
+    if options.model == "scene":
+        return settings
+    if options.model == "single":
+        return replace(settings, multiple_scattering="none", sky_elements=0)
+    black = isinstance(sky, ConstantSky) and float(sky.radiance.abs().max()) == 0.0 and (
+        sky.ground_radiance is None or float(sky.ground_radiance.abs().max()) == 0.0)
+    return replace(settings, multiple_scattering=options.ms_method, sky_elements=0 if black else options.sky_elements)
 
 
 def build_model(target: Target, options: FitOptions):
@@ -82,7 +101,7 @@ def build_model(target: Target, options: FitOptions):
             from cloudfit.fit.params import scaled_camera
 
             camera = scaled_camera(camera, target.width, target.height)
-        settings = st.settings
+        settings = fit_render_settings(st.settings, options, st.sky)
         sky = st.sky
         sun_irr = st.sun.irradiance
         sun_dir = st.sun.direction.double()
@@ -93,10 +112,10 @@ def build_model(target: Target, options: FitOptions):
         el, az = angles_from_direction(sun_dir)
     else:
         camera = photo_camera(target, options)
-        settings = RenderSettings(multiple_scattering=options.photo_multiple_scattering,
-                                  sky_elements=options.photo_sky_elements)
         sky_med = np.median(target.background.reshape(-1, 3), 0) if target.background is not None else [0.05, 0.08, 0.15]
         sky = ConstantSky(torch.tensor(np.asarray(sky_med, dtype=np.float64)))
+        settings = fit_render_settings(RenderSettings(), options if options.model != "scene" else
+                                       dataclasses.replace(options, model="full"), sky)
         sun_irr = torch.ones(3, dtype=torch.float64)
         sun_dir = None
         phase, rf = "cornette_shanks", 0.05
@@ -246,54 +265,6 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
 
 
 # ---------------------------------------------------------------------------------------------
-# uncertainties
-# ---------------------------------------------------------------------------------------------
-
-def uncertainties(objective, u: torch.Tensor, cached=None) -> dict:
-    """1-sigma of every free parameter from the Gauss-Newton Hessian J^T J of the L2 residuals at u:
-    Cov_u = s^2 (J^T J)^+ with s^2 = |r|^2 / (N - P), propagated to physical values through the
-    transforms' Jacobian D: Cov = D Cov_u D^T. J comes from the bridge's torch side (P double-vjp JVPs)."""
-    from cloudfit.fit.jax_bridge import TorchFunction
-    from cloudfit.fit.losses import Objective
-
-    obj = objective
-    if not obj.least_squares:
-        obj = Objective(objective.model, objective.params, objective.base, objective.data, {"l2": 1.0},
-                        objective.resolution, 0.0, None)
-    P = int(u.numel())
-    N = obj.num_residuals()
-    # reuse the least-squares solver's bridge (its Jacobian at the optimum is often cached already)
-    tf = cached if cached is not None and cached.n_in == P and cached.n_out == N else \
-        TorchFunction(obj.residuals, P, N, dtype=torch.float64)
-    r = tf.value(u.numpy())
-    J = tf.jacobian(u.numpy())
-    dof = max(N - P, 1)
-    s2 = float(np.sum(r * r)) / dof
-    H = J.T @ J
-    w, V = np.linalg.eigh(H)
-    cutoff = max(w.max(), 1e-300) * 1e-12
-    inv = np.where(w > cutoff, 1.0 / np.where(w > cutoff, w, 1.0), 0.0)
-    cov_u = s2 * (V * inv) @ V.T
-    unidentified = w <= cutoff
-    ud = u.detach().clone()
-    D = torch.autograd.functional.jacobian(lambda x: obj.params.physical_vector(x, obj.base), ud).numpy()
-    phys = obj.params.physical_vector(ud, obj.base).detach().numpy()
-    cov = D @ cov_u @ D.T
-    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    # a parameter along a null direction of J^T J is unidentified: infinite sigma
-    null_weight = (V[:, unidentified] ** 2).sum(1) if unidentified.any() else np.zeros(P)
-    names = obj.params.names()
-    out = {}
-    for i, n in enumerate(names):
-        s = float("inf") if null_weight[i] > 1e-2 else float(sig[i])
-        out[n] = dict(value=float(phys[i]), sigma=s)
-    out["_meta"] = dict(residual_variance=s2, dof=dof, jtj_condition=float(w.max() / max(w.min(), 1e-300)),
-                        unidentified_directions=int(unidentified.sum()), jacobian_shape=[int(N), int(P)],
-                        bridge_stats=dict(tf.stats))
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
 # the fit loop
 # ---------------------------------------------------------------------------------------------
 
@@ -350,6 +321,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
     from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
     from cloudfit.fit.params import CloudState, FitParameters
+    from cloudfit.fit.priors import Prior, build_priors, stage_prior_weight
 
     options = options or FitOptions()
     torch.manual_seed(options.seed)
@@ -379,9 +351,13 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     def stage_resolution(s):
         return level_resolution(full_res, stage_level(s))
 
-    def objective_for(state, params, stage, u_prior=None):
+    def objective_for(state, params, stage, u_prior=None, prior_weight=0.0):
         return Objective(model, params, state, levels_data[stage_level(stage)], options.loss, stage_resolution(stage),
-                         options.reg_weight, u_prior, options.log_eps)
+                         options.reg_weight, u_prior, options.log_eps, priors=priors, prior_weight=prior_weight)
+
+    elevation_min = 0.5 if (options.priors and options.sun_above_horizon and "sun" in free) else -89.5
+    param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
+    priors: list = []
 
     history: list = []
     structure: list = []
@@ -400,10 +376,15 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         elapsed_before = ck["elapsed"]
         start_stage, start_iter = ck["stage"], ck["iteration"]
         info.update(ck["info"])
+        priors = [Prior(**p) for p in info.get("priors", [])]
         info["resumed_from"] = dict(stage=start_stage, iteration=start_iter, elapsed_s=elapsed_before)
     else:
         state, discs, init_info = initial_state(target, model, base, options)
         state = _exposure_init(state, model, target, levels_data, free)
+        if elevation_min > -89.5:  # the sun above the horizon: start inside the bound
+            state = dataclasses.replace(state, sun_elevation_deg=state.sun_elevation_deg.clamp(1.0, 89.0))
+        priors = build_priors(options, free, state, target.kind)
+        init_info["priors"] = [p.to_json() for p in priors]
         info.update(init_info)
         structure.append(dict(stage=-1, action="init", balls=state.num_balls,
                               criterion=f"disc packing of the cloud mask's distance transform to {options.init_coverage:.0%} coverage"))
@@ -429,14 +410,14 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     def elapsed():
         return elapsed_before + time.perf_counter() - t0
 
-    def checkpoint(stage, it, st, params_, solver_, u_prior_, stage_loss0_):
+    def checkpoint(stage, it, st, params_, solver_, u_prior_, stage_loss0_, prior_weight_=0.0):
         if ckpt_path is None:
             return
         save_checkpoint(ckpt_path, dict(
             fingerprint=fp, stage=stage, iteration=it, state=st.to_json(),
             params=None if params_ is None else params_.to_json(),
             solver=None if solver_ is None else solver_.state_dict(),
-            u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_,
+            u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_, prior_weight=prior_weight_,
             history=history, structure=structure, elapsed=elapsed(), info=info, evaluations=total_evals))
 
     try:
@@ -448,11 +429,20 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                 params = FitParameters.from_json(ck["params"])
                 u_prior = ck["u_prior"]
                 stage_loss0 = ck["stage_loss0"]
+                prior_weight = float(ck.get("prior_weight", 0.0))
+                objective = objective_for(state, params, stage, u_prior, prior_weight)
             else:
-                params = FitParameters.for_state(free, state, albedo_min=options.albedo_min)
+                params = FitParameters.for_state(free, state, **param_kw)
                 u_prior = params.pack(state)
                 stage_loss0 = None
-            objective = objective_for(state, params, stage, u_prior)
+                objective = objective_for(state, params, stage, u_prior)
+                prior_weight = 0.0
+                if priors:  # the image residuals' own noise weighs the priors (cloudfit.fit.priors)
+                    est = stage_prior_weight(objective, u_prior, options.noise_block_px)
+                    prior_weight = est["variance"]
+                    objective.with_prior_weight(prior_weight)
+                    info.setdefault("prior_weights", []).append(dict(stage=stage, weight=prior_weight,
+                                                                     inflation=est["inflation"]))
             name = options.stage_solver(stage == n_stages - 1)
             solver = _make_solver(name, objective, u_prior, options, n_iters)
             it0 = 0
@@ -500,7 +490,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                     stop = True
                     break
                 if options.checkpoint_every and (it + 1) % options.checkpoint_every == 0 and it + 1 < n_iters:
-                    checkpoint(stage, it + 1, state, params, solver, u_prior, stage_loss0)
+                    checkpoint(stage, it + 1, state, params, solver, u_prior, stage_loss0, prior_weight)
                     if stop_after is not None and global_it >= stop_after:
                         bar.close()
                         return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
@@ -520,7 +510,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
             if stage < n_stages - 1:
                 if options.prune or options.grow:
                     state = structure_round(state, model, levels_data[level],
-                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, albedo_min=options.albedo_min), st),
+                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, **param_kw), st),
                                             options, target, structure, stage)
                 checkpoint(stage + 1, 0, state, None, None, None, None)
                 if stop_after is not None and global_it >= stop_after:
@@ -540,8 +530,9 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         final_obj, _, final_solver = last_objective
         final_params, u_star = final_obj.params, last_u
     else:
-        final_params = FitParameters.for_state(free, state, albedo_min=options.albedo_min)
-        final_obj = objective_for(state, final_params, n_stages - 1, None)
+        final_params = FitParameters.for_state(free, state, **param_kw)
+        final_obj = objective_for(state, final_params, n_stages - 1, None,
+                                  float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
         u_star, final_solver = final_params.pack(state), None
     with torch.no_grad():
         img, alpha = final_obj.image(u_star)
@@ -564,8 +555,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     unc = {}
     if options.uncertainty and math.isfinite(final_loss):
         try:
-            cached = getattr(final_solver, "tf", None) if final_solver is not None and final_obj.least_squares else None
-            unc = uncertainties(final_obj, u_star, cached)
+            unc = uncertainties(final_obj, u_star, options.uncertainty_params, options.noise_block_px)
         except Exception as exc:  # report, never crash at the end of a fit
             unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
     if target.truth is not None:

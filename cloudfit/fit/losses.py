@@ -118,18 +118,22 @@ class LossFunction:
     def least_squares(self) -> bool:
         return all(k in LSQ_TERMS for k in self.terms)
 
-    def residuals(self, f: torch.Tensor) -> torch.Tensor:
-        """Residual vector whose sum of squares is the least-squares part of the loss."""
+    def residual_images(self, f: torch.Tensor) -> torch.Tensor:
+        """(T, H, W, C) residuals of the T least-squares terms (T = 0 without any)."""
         t, w = self.data.image, self.data.weight[..., None]
         parts = []
         if "l2" in self.terms:
-            parts.append((torch.sqrt(self.terms["l2"] * w / self.norm_l2) * (f - t)).reshape(-1))
+            parts.append(torch.sqrt(self.terms["l2"] * w / self.norm_l2) * (f - t))
         if "log_l2" in self.terms:
-            parts.append((torch.sqrt(self.terms["log_l2"] * w / (3.0 * self.wsum)) *
-                          (torch.log(f.clamp_min(0.0) + self.eps) - self.log_t)).reshape(-1))
+            parts.append(torch.sqrt(self.terms["log_l2"] * w / (3.0 * self.wsum)) *
+                         (torch.log(f.clamp_min(0.0) + self.eps) - self.log_t))
         if not parts:
-            return f.new_zeros(0)
-        return torch.cat(parts)
+            return f.new_zeros((0,) + tuple(f.shape))
+        return torch.stack(parts)
+
+    def residuals(self, f: torch.Tensor) -> torch.Tensor:
+        """Residual vector whose sum of squares is the least-squares part of the loss."""
+        return self.residual_images(f).reshape(-1)
 
     def other_terms(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         """The non-least-squares terms, weighted."""
@@ -168,20 +172,30 @@ class LossFunction:
 
 
 class Objective:
-    """Unconstrained parameter vector -> fitted image -> residuals / scalar loss."""
+    """Unconstrained parameter vector -> fitted image -> residuals / scalar loss.
+
+    Residual vector: the image residuals (``LossFunction``), the ridge on ``u - u_prior``, then the
+    priors' standardised residuals times ``sqrt(prior_weight)`` (``priors``)."""
 
     def __init__(self, model, params, base, data: LevelData, terms: dict[str, float], resolution: int,
-                 reg_weight: float = 1e-9, u_prior: torch.Tensor | None = None, log_eps: float = 0.02):
+                 reg_weight: float = 1e-9, u_prior: torch.Tensor | None = None, log_eps: float = 0.02,
+                 priors: list | None = None, prior_weight: float = 0.0):
         self.model, self.params, self.base, self.data = model, params, base, data
         self.loss_fn = LossFunction(terms, data, log_eps)
         self.resolution = int(resolution)
         self.reg_weight = float(reg_weight)
         self.u_prior = None if u_prior is None else u_prior.detach().to(torch.float64)
+        self.priors = list(priors or [])
+        self.prior_weight = float(prior_weight)
         self.evaluations = 0
 
     @property
     def least_squares(self) -> bool:
         return self.loss_fn.least_squares
+
+    def with_prior_weight(self, weight: float) -> "Objective":
+        self.prior_weight = float(weight)
+        return self
 
     def image(self, u: torch.Tensor):
         state = self.params.unpack(u, self.base)
@@ -194,25 +208,44 @@ class Objective:
             return u.new_zeros(0)
         return (self.reg_weight ** 0.5) * (u - self.u_prior.to(u.dtype))
 
-    def residuals(self, u: torch.Tensor) -> torch.Tensor:
-        """Residual vector (image residuals, then the ridge), float64-compatible."""
+    def prior_z(self, u: torch.Tensor) -> torch.Tensor:
+        """The priors' standardised residuals (unweighted)."""
+        from cloudfit.fit.priors import prior_residuals
+
+        if not self.priors:
+            return u.new_zeros(0)
+        return prior_residuals(self.priors, self.params.unpack(u, self.base)).to(u.dtype)
+
+    def _prior(self, u: torch.Tensor) -> torch.Tensor:
+        if not self.priors or self.prior_weight <= 0:
+            return u.new_zeros(0)
+        return (self.prior_weight ** 0.5) * self.prior_z(u)
+
+    def residual_images(self, u: torch.Tensor) -> torch.Tensor:
         img, _ = self.image(u)
-        return torch.cat([self.loss_fn.residuals(img).to(u.dtype), self._reg(u)])
+        return self.loss_fn.residual_images(img)
+
+    def residuals(self, u: torch.Tensor) -> torch.Tensor:
+        """Residual vector (image residuals, the ridge, the priors), float64-compatible."""
+        img, _ = self.image(u)
+        return torch.cat([self.loss_fn.residuals(img).to(u.dtype), self._reg(u), self._prior(u)])
+
+    def num_image_residuals(self) -> int:
+        return self.data.image.numel() * sum(1 for k in ("l2", "log_l2") if k in self.loss_fn.terms)
+
+    def num_ridge_residuals(self) -> int:
+        return self.params.size if (self.reg_weight > 0 and self.u_prior is not None) else 0
+
+    def num_prior_residuals(self) -> int:
+        return len(self.priors) if (self.priors and self.prior_weight > 0) else 0
 
     def num_residuals(self) -> int:
-        n = 0
-        if "l2" in self.loss_fn.terms:
-            n += self.data.image.numel()
-        if "log_l2" in self.loss_fn.terms:
-            n += self.data.image.numel()
-        if self.reg_weight > 0 and self.u_prior is not None:
-            n += self.params.size
-        return n
+        return self.num_image_residuals() + self.num_ridge_residuals() + self.num_prior_residuals()
 
     def loss(self, u: torch.Tensor) -> torch.Tensor:
         img, _ = self.image(u)
         loss = self.loss_fn.total(img).to(u.dtype)
-        r = self._reg(u)
+        r = torch.cat([self._reg(u), self._prior(u)])
         return loss + (r * r).sum()
 
     def image_only_loss(self, u: torch.Tensor) -> float:

@@ -15,6 +15,8 @@ SOLVERS = ("adam", "lbfgs", "lm", "dogleg", "gauss_newton", "bfgs")
 TORCH_SOLVERS = ("adam", "lbfgs")
 JAX_SOLVERS = ("lm", "dogleg", "gauss_newton", "bfgs")
 LOSS_MASKS = ("all", "cloud", "dilated")
+MODELS = ("full", "single", "scene")
+MS_METHODS = ("diffusion", "reference_pattern+diffusion", "discrete_ordinates", "auto")
 DEFAULT_FREE_RENDER = ("centres", "radii", "densities", "g", "albedo")
 # albedo is not in the photo default: with single scattering the image is linear in albedo x exposure
 # gain, so with an unknown exposure the albedo is not identified (J^T J reports it as 'inf')
@@ -30,13 +32,13 @@ class FitOptions:
     """Every option of ``cloudfit fit`` (keys of an ``--options`` TOML file / ``--set``)."""
 
     solver: str = field(default="adam", metadata=_meta("adam, lbfgs (torch); lm, dogleg, gauss_newton, bfgs (optimistix)", choices=SOLVERS))
-    final_solver: str = field(default="auto", metadata=_meta("solver of the last (full-size) stage; 'auto': lm after adam's coarse stages when the loss is a sum of squares, else the same as solver", choices=("auto",) + SOLVERS))
+    final_solver: str = field(default="auto", metadata=_meta("solver of the last (full-size) stage; 'auto': lm after adam's coarse stages when the loss is a sum of squares and model is not full, else the same as solver", choices=("auto",) + SOLVERS))
     free: list | str = field(default="auto", metadata=_meta("free parameter groups, or 'auto' (renders: centres, radii, densities, g, albedo; photos: centres, radii, densities, g, sun, exposure, white_balance)"))
     loss: dict = field(default_factory=lambda: {"l2": 1.0}, metadata=_meta("loss terms and weights: l2, log_l2, l1, log_l1, ssim, ms_ssim"))
     loss_mask: str = field(default="all", metadata=_meta("pixels in the loss: all, cloud, dilated (cloud mask grown by 5 %)", choices=LOSS_MASKS))
     log_eps: float = field(default=0.02, metadata=_meta("log losses use ln(x + log_eps * mean(target))", min=0.0))
     levels: int = field(default=2, metadata=_meta("coarse pyramid levels before the full-size one (0 = no pyramid)", min=0, max=5))
-    iters: list = field(default_factory=lambda: [150, 250, 20], metadata=_meta("iterations per stage, coarse to fine (levels + 1 entries)"))
+    iters: list = field(default_factory=lambda: [150, 200, 50], metadata=_meta("iterations per stage, coarse to fine (levels + 1 entries)"))
     lr: float = field(default=0.05, metadata=_meta("Adam learning rate on the unconstrained variables", min=0.0, min_exclusive=True))
     lr_decay: float = field(default=0.1, metadata=_meta("Adam: learning rate at a stage's end / at its start", min=0.0, max=1.0, min_exclusive=True))
     lbfgs_history: int = field(default=20, metadata=_meta("L-BFGS memory", min=1))
@@ -47,8 +49,16 @@ class FitOptions:
     max_balls: int = field(default=24, metadata=_meta("most balls of the initial packing and of growth", min=1, max=512))
     init_coverage: float = field(default=0.97, metadata=_meta("initial packing stops at this fraction of cloud pixels covered", min=0.0, max=1.0))
     min_radius_px: float = field(default=1.5, metadata=_meta("smallest initial ball radius in pixels", min=0.0))
+    model: str = field(default="full", metadata=_meta("forward model of the fit: full = orders >= 2 by ms_method and sky light on the cloud from sky_elements elements (the default); single = single scattering only (fast preview, biased: the missing orders are absorbed into g); scene = the render settings of the target's scene file (photos: as full)", choices=MODELS))
+    ms_method: str = field(default="diffusion", metadata=_meta("model = full: how orders >= 2 are computed (diffusion: fast; discrete_ordinates: converging, 5-10x the cost per iteration, see docs/multiple-scattering.md)", choices=MS_METHODS))
+    sky_elements: int = field(default=6, metadata=_meta("model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky colour)", choices=(0, 6, 14, 18, 26)))
+    priors: bool = field(default=True, metadata=_meta("physical priors on g, albedo and exposure (below) and the sun above the horizon; false = the image alone (a parameter it cannot determine is then reported as such)"))
+    prior_g: list = field(default_factory=lambda: [0.85, 0.05], metadata=_meta("[mean, sigma] of the Gaussian prior on g: water-droplet clouds in visible light have a Mie mean cosine of 0.84-0.87"))
+    prior_albedo: list = field(default_factory=lambda: [-3.5, 0.75], metadata=_meta("[mean, sigma] of the Gaussian prior on log10(1 - albedo): water clouds in visible light, albedo 0.99-0.99999 at 2 sigma"))
+    prior_exposure_sigma: float = field(default=2.0, metadata=_meta("photos: sigma (stops) of the prior on the exposure around its initial least-squares estimate (0 = none)", min=0.0))
+    sun_above_horizon: bool = field(default=True, metadata=_meta("with priors: a fitted sun stays 0.5-89.5 deg above the horizon"))
     g_init: float = field(default=0.7, metadata=_meta("initial asymmetry g", min=-0.98, max=0.98))
-    albedo_init: float = field(default=0.95, metadata=_meta("initial albedo", min=0.01, max=0.9999))
+    albedo_init: float = field(default=0.999, metadata=_meta("initial albedo", min=0.01, max=0.99999))
     albedo_min: float = field(default=0.9, metadata=_meta("lower bound of a fitted albedo (water clouds in visible light: 0.99-0.99999; with single scattering the albedo trades off against g, and unbounded fits drifted to 0.7-0.8)", min=0.0, max=0.999))
     depth_km: float | None = field(default=None, metadata=_meta("initial ball depth (default: camera to look_at; photos: photo_distance_km)", min=0.0, min_exclusive=True))
     prune: bool = field(default=True, metadata=_meta("remove balls the image does not need"))
@@ -62,13 +72,13 @@ class FitOptions:
     time_limit_s: float = field(default=900.0, metadata=_meta("stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)", min=0.0))
     divergence_factor: float = field(default=1e3, metadata=_meta("'diverged' when the loss exceeds this times the stage's initial loss", min=1.0))
     poor_fit_rmse: float = field(default=0.5, metadata=_meta("end with status 'poor_fit' when the cloud pixels' relative RMSE stays above this (0 = off)", min=0.0))
-    uncertainty: bool = field(default=True, metadata=_meta("compute J^T J uncertainties at the optimum"))
+    uncertainty: bool = field(default=True, metadata=_meta("compute uncertainties at the optimum (Laplace posterior with the residuals' block-correlated noise; see docs/fitting.md)"))
+    uncertainty_params: str = field(default="global", metadata=_meta("global: over the scene-wide parameters (g, albedo, exposure, sun, ..., a common density scale and a common size scale of the balls; the balls' shapes held): a few Jacobian columns; all: over every free parameter (one Jacobian column each)", choices=("global", "all")))
+    noise_block_px: int = field(default=8, metadata=_meta("side (pixels, full size) of the residual blocks over which the fit's noise is taken as correlated", min=1, max=256))
     photo_fov_deg: float = field(default=45.0, metadata=_meta("photos: vertical field of view of the default camera", min=1.0, max=170.0))
     photo_pitch_deg: float = field(default=20.0, metadata=_meta("photos: camera pitch above the horizon", min=-89.0, max=89.0))
     photo_distance_km: float = field(default=5.0, metadata=_meta("photos: distance to the cloud", min=0.0, min_exclusive=True))
     photo_extinction: float = field(default=30.0, metadata=_meta("photos: extinction per unit density (km^-1)", min=0.0, min_exclusive=True))
-    photo_multiple_scattering: str = field(default="none", metadata=_meta("photos: render.multiple_scattering of the fit's renders (none = single scattering, fastest; diffusion = all orders >= 2, ~3x the cost per iteration)", choices=("none", "reference_pattern", "reference_pattern+diffusion", "diffusion", "auto")))
-    photo_sky_elements: int = field(default=0, metadata=_meta("photos: sky elements lighting the cloud with the photo's median sky colour (0 = no sky light on the cloud)", min=0, max=26))
     max_size: int = field(default=128, metadata=_meta("photos are downsampled to at most this many pixels on the longer edge", min=8, max=4096))
     seed: int = field(default=0, metadata=_meta("random seed"))
 
@@ -89,7 +99,7 @@ class FitOptions:
                 continue
             if "choices" in m and v not in m["choices"]:
                 raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}",
-                                         expected="one of " + ", ".join(m["choices"]), got=v)
+                                         expected="one of " + ", ".join(map(str, m["choices"])), got=v)
             if isinstance(v, (int, float)) and not isinstance(v, bool):
                 if not math.isfinite(v):
                     raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}", expected="a finite number", got=v)
@@ -120,6 +130,16 @@ class FitOptions:
             raise CloudfitInputError("least-squares solvers need a sum-of-squares loss", file=file, key="fit.loss",
                                      expected="only l2 / log_l2 with solver " + str(self.final_solver or self.solver), got=self.loss,
                                      fix="use solver adam, lbfgs or bfgs for l1/ssim/ms_ssim")
+        for key in ("prior_g", "prior_albedo"):
+            v = getattr(self, key)
+            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                                         and math.isfinite(x) for x in v) and v[1] > 0):
+                raise CloudfitInputError("invalid value", file=file, key=f"fit.{key}", expected="[mean, sigma] with sigma > 0", got=v)
+        if not -0.98 <= self.prior_g[0] <= 0.98:
+            raise CloudfitInputError("invalid value", file=file, key="fit.prior_g", expected="a mean in [-0.98, 0.98]", got=self.prior_g)
+        if not self.prior_albedo[0] < 0:
+            raise CloudfitInputError("invalid value", file=file, key="fit.prior_albedo",
+                                     expected="a mean of log10(1 - albedo) below 0", got=self.prior_albedo)
         if not isinstance(self.iters, (list, tuple)) or len(self.iters) != self.levels + 1 or \
                 not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.iters):
             raise CloudfitInputError("invalid value", file=file, key="fit.iters",
@@ -211,7 +231,9 @@ class FitOptions:
         if self.final_solver != "auto":
             return self.final_solver
         lsq = all(k in LSQ_TERMS for k, w in self.loss.items() if w)
-        return "lm" if (self.solver == "adam" and lsq and self.levels > 0) else self.solver
+        # LM needs the full Jacobian (one JVP per parameter) every step: affordable with single
+        # scattering (~7 s per step at 80^2), not with the full model (~21 s per step)
+        return "lm" if (self.solver == "adam" and lsq and self.levels > 0 and self.model != "full") else self.solver
 
     def free_groups(self, kind: str) -> tuple[str, ...]:
         if self.free == "auto":

@@ -13,7 +13,8 @@ densities      d = s_d softplus(u)  (>= 0)                  u = softplus^-1(d / 
 g              g = g_max tanh(u),  g_max = 0.99             u = atanh(g / g_max)
 albedo         a = a_min + (a_max - a_min) sigmoid(4 u)     logit / 4
 extinction     k = k_ref exp(u)  (km^-1)                    log(k / k_ref)
-sun            elevation = 89.5 tanh(u_el) deg,             u_el = atanh(el / 89.5),
+sun            elevation = lo + (89.5 - lo)(tanh(u_el) + 1)/2  u_el = atanh(2 (el - lo)/(89.5 - lo) - 1)
+               deg (lo = -89.5, or 0.5 with the priors),
                azimuth = az_ref + (180/pi) u_az deg         u_az = radians(az - az_ref)
 exposure       gain 2^u  (u in stops)                       stops
 white_balance  RGB gains (2^u_r, 1, 2^u_b)                  log2 gains of R and B vs G
@@ -119,6 +120,7 @@ class FitParameters:
     azimuth_ref: float = 0.0
     albedo_min: float = 0.0
     albedo_max: float = 1.0
+    elevation_min: float = -ELEV_MAX
 
     def __post_init__(self) -> None:
         bad = [g for g in self.free if g not in GROUPS]
@@ -191,7 +193,9 @@ class FitParameters:
             elif g == "extinction":
                 parts.append(torch.log(s.extinction_scale / self.extinction_ref).reshape(1))
             elif g == "sun":
-                el = torch.atanh((s.sun_elevation_deg / ELEV_MAX).clamp(-0.999999, 0.999999))
+                lo = self.elevation_min
+                x = 2.0 * (s.sun_elevation_deg - lo) / (ELEV_MAX - lo) - 1.0
+                el = torch.atanh(x.clamp(-0.999999, 0.999999))
                 az = torch.deg2rad(s.sun_azimuth_deg - self.azimuth_ref)
                 parts.append(torch.stack([el, az]))
             elif g == "exposure":
@@ -223,7 +227,8 @@ class FitParameters:
             elif g == "extinction":
                 vals["extinction_scale"] = self.extinction_ref * torch.exp(x[0])
             elif g == "sun":
-                vals["sun_elevation_deg"] = ELEV_MAX * torch.tanh(x[0])
+                lo = self.elevation_min
+                vals["sun_elevation_deg"] = lo + (ELEV_MAX - lo) * 0.5 * (torch.tanh(x[0]) + 1.0)
                 vals["sun_azimuth_deg"] = self.azimuth_ref + torch.rad2deg(x[1])
             elif g == "exposure":
                 vals["exposure_stops"] = x[0]

@@ -160,11 +160,9 @@ def report_dict(result, target, options) -> dict:
                              exposure_stops=_f(s.exposure_stops), white_balance_log2=s.white_balance.tolist(),
                              sky_scale=_f(s.sky_scale))
     d["parameters"] = {k: v for k, v in result.uncertainty.items() if k != "_meta"}
-    d["uncertainty_method"] = dict(
-        method="1-sigma from the Gauss-Newton Hessian J^T J of the L2 residuals at the optimum: "
-               "Cov = s^2 (J^T J)^+ with s^2 = |r|^2/(N-P), mapped to physical units through the transforms; "
-               "'inf' = not identified by the image (null direction of J^T J)",
-        **result.uncertainty.get("_meta", {}))
+    d["uncertainty_method"] = dict(result.uncertainty.get("_meta", {}))
+    d["uncertainty_method"].setdefault("note", "sigma: posterior 1-sigma (with the priors; 'inf' = not identified); "
+                                       "sigma_iid: the same with independent residuals; sigma_image_only: without the priors")
     if target.truth is not None:
         d["truth"] = {k: v for k, v in target.truth.items() if k != "metaballs"}
     d["history"] = result.history

@@ -78,8 +78,15 @@ class FitResult:
         for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim"):
             if k in self.metrics:
                 lines.append(f"{k}: {self.metrics[k]:.4g}")
-        for k in ("g", "albedo", "extinction", "exposure"):
+        for k in ("g", "albedo", "log10_one_minus_albedo", "optical_thickness", "extinction", "exposure",
+                  "density_scale_log"):
             if k in self.uncertainty:
                 u = self.uncertainty[k]
                 lines.append(f"{k} = {u['value']:.4f} +- {u['sigma']:.2g}")
+        meta = self.uncertainty.get("_meta", {})
+        for q, d in meta.get("determination", {}).items():
+            frac = d.get("information_fraction")
+            lines.append(f"{q}: {d['statement']}" + (f" (information fraction {frac:.2f})" if frac is not None else ""))
+        for k, c in meta.get("correlations", {}).items():
+            lines.append(f"correlation {k}: {c:+.2f}")
         return "\n".join(lines)

@@ -328,6 +328,11 @@ def render_scene_target(scene_dict: dict, name: str = "synthetic") -> Target:
                   dict(mask=dict(method="render alpha > 0.02")))
 
 
-def builtin_target(seed: int = 3, size: int = 80) -> Target:
-    """The built-in synthetic target of ``cloudfit fit`` with no TARGET: a random 7-ball cloud at 80x80."""
-    return render_scene_target(random_cloud_scene(seed, n_balls=7, size=size, resolution=40), name=f"builtin:seed{seed}")
+def builtin_target(seed: int = 3, size: int = 64) -> Target:
+    """The built-in synthetic target of ``cloudfit fit`` with no TARGET: a random 7-ball cloud at
+    64x64 with water-cloud optics (albedo 0.9995, g 0.85, Cornette-Shanks), rendered with the full
+    model (diffusion for orders >= 2, 6 sky elements): the model a default fit uses."""
+    sd = random_cloud_scene(seed, n_balls=7, size=size, resolution=32, multiple_scattering="diffusion")
+    sd["medium"].update(albedo=0.9995, g=0.85)
+    sd["render"]["sky_elements"] = 6
+    return render_scene_target(sd, name=f"builtin:seed{seed}")

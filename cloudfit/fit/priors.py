@@ -1,0 +1,153 @@
+"""Physical priors of a fit and the noise scale that weighs them against the image.
+
+A fit minimises ``|r|^2 + w |z|^2``: ``r`` the image residuals in loss units (``losses``), ``z`` the
+priors' standardised residuals ``(q - mean) / sigma``. For the minimum to be the maximum of the
+posterior ``p(image | params) p(params)`` the prior weight must be the variance of one residual,
+counted the way the residuals are correlated: model error (and a path tracer's noise at a few
+samples per pixel) is smooth over several pixels, so ``n`` correlated residuals carry less than ``n``
+residuals' worth of information. ``block_noise_variance`` estimates that variance from sums over
+blocks of ``b x b`` pixels (all channels and loss terms of a block summed): for independent residuals
+``E[S_b^2] / n_b`` is their variance; for residuals equal within a block it is ``n_b`` times larger,
+so a block counts once. The blocks are weighted (by cloud pixels at a stage's start, by the
+Jacobian's weight at the optimum: the noise where the parameters look).
+
+Priors (``FitOptions``; all switched off by ``priors = false``):
+
+=================== ======================================== =========================================
+quantity q          default prior                            why
+=================== ======================================== =========================================
+g                   N(0.85, 0.05)                            Mie mean cosine of water droplets in
+                                                             visible light: 0.84-0.87
+log10(1 - albedo)   N(-3.5, 0.75)                            water clouds in visible light: albedo
+                                                             0.99-0.99999 at 2 sigma
+exposure (photos)   N(initial estimate, 2 stops)             keeps a photo's unknown gain finite
+sun elevation       0.5-89.5 deg (a bound, not a Gaussian)   the sun lights the cloud from above the
+                                                             horizon
+=================== ======================================== =========================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class Prior:
+    """A Gaussian prior N(mean, sigma^2) on one scalar function of the state."""
+
+    quantity: str  # "g", "log10_one_minus_albedo", "exposure_stops"
+    mean: float
+    sigma: float
+
+    def value(self, state) -> torch.Tensor:
+        if self.quantity == "g":
+            return state.g
+        if self.quantity == "log10_one_minus_albedo":
+            return torch.log10(torch.clamp(1.0 - state.albedo, min=1e-12))
+        if self.quantity == "exposure_stops":
+            return state.exposure_stops
+        raise ValueError(f"unknown prior quantity {self.quantity!r}")
+
+    def residual(self, state) -> torch.Tensor:
+        return (self.value(state) - self.mean) / self.sigma
+
+    def to_json(self) -> dict:
+        return dict(quantity=self.quantity, mean=self.mean, sigma=self.sigma)
+
+
+PRIOR_GROUP = {"g": "g", "log10_one_minus_albedo": "albedo", "exposure_stops": "exposure"}
+
+
+def build_priors(options, free, state, kind: str) -> list[Prior]:
+    """The priors of the free groups (none when ``options.priors`` is off). The exposure prior is
+    centred on ``state``'s exposure (the initial least-squares estimate) and only for photos."""
+    if not options.priors:
+        return []
+    out = []
+    if "g" in free:
+        out.append(Prior("g", float(options.prior_g[0]), float(options.prior_g[1])))
+    if "albedo" in free:
+        out.append(Prior("log10_one_minus_albedo", float(options.prior_albedo[0]), float(options.prior_albedo[1])))
+    if "exposure" in free and kind == "photo" and options.prior_exposure_sigma > 0:
+        out.append(Prior("exposure_stops", float(state.exposure_stops), float(options.prior_exposure_sigma)))
+    return out
+
+
+def prior_residuals(priors: list[Prior], state) -> torch.Tensor:
+    """Standardised prior residuals z (len(priors),)."""
+    if not priors:
+        return state.g.new_zeros(0)
+    return torch.stack([p.residual(state).reshape(()) for p in priors])
+
+
+def block_sums(residual_images: torch.Tensor, block: int) -> torch.Tensor:
+    """Sums of residuals over b x b pixel blocks (partial blocks at the edges included).
+
+    residual_images: (T, H, W, C) residuals of T loss terms -> (nH, nW) block sums over T, C and
+    the block's pixels."""
+    x = residual_images.sum(dim=(0, 3))  # (H, W)
+    H, W = x.shape
+    nH, nW = -(-H // block), -(-W // block)
+    pad = x.new_zeros(nH * block, nW * block)
+    pad[:H, :W] = x
+    return pad.reshape(nH, block, nW, block).sum(dim=(1, 3))
+
+
+def block_counts(weight: torch.Tensor, block: int, per_pixel: int) -> torch.Tensor:
+    """Residual entries with nonzero weight per block: (nH, nW)."""
+    return block_sums((weight > 0).to(torch.float64)[None, ..., None], block) * per_pixel
+
+
+def block_noise_variance(residual_images: torch.Tensor, weight: torch.Tensor, block: int,
+                         block_weights: torch.Tensor | None = None) -> dict:
+    """Variance of one residual (loss units), counting residuals correlated within a block once.
+
+    Args:
+        residual_images: (T, H, W, C) image residuals (loss units) of T least-squares terms.
+        weight: (H, W) pixel weights (0 = ignored pixel).
+        block: block side in pixels.
+        block_weights: (nH, nW) weights of the blocks (default: their counts of weighted entries).
+
+    Returns dict(variance = sum_b w_b S_b^2 / n_b / sum_b w_b (at least the independent-residual
+    estimate), iid_variance, inflation = variance / iid_variance, blocks = blocks used)."""
+    r = residual_images.detach().to(torch.float64)
+    T, H, W, C = r.shape
+    S = block_sums(r, block)
+    n = block_counts(weight.detach().to(torch.float64), block, T * C)
+    sq = block_sums(r * r, block)
+    w = n if block_weights is None else block_weights.detach().to(torch.float64)
+    use = (n > 0) & (w > 0)
+    if not bool(use.any()):
+        return dict(variance=0.0, iid_variance=0.0, inflation=1.0, blocks=0)
+    wu, nu = w[use], n[use]
+    corr = float((wu * S[use] ** 2 / nu).sum() / wu.sum())
+    iid = float((wu * sq[use] / nu).sum() / wu.sum())
+    var = max(corr, iid)
+    return dict(variance=var, iid_variance=iid, inflation=var / iid if iid > 0 else 1.0, blocks=int(use.sum()))
+
+
+def level_block(block_px: int, level: int) -> int:
+    """The block side at pyramid level ``level`` (same physical area as ``block_px`` at full size)."""
+    return max(1, int(round(block_px / 2 ** level)))
+
+
+def stage_prior_weight(objective, u: torch.Tensor, block_px: int) -> dict:
+    """The prior weight of a stage: the block noise variance of the image residuals at u (at the
+    stage's start), blocks weighted by their cloud pixels."""
+    with torch.no_grad():
+        imgs = objective.residual_images(u)
+    data = objective.data
+    b = level_block(block_px, data.level)
+    cloud_w = block_sums(data.cloud.to(torch.float64)[None, ..., None], b)
+    est = block_noise_variance(imgs, data.weight, b, cloud_w if bool((cloud_w > 0).any()) else None)
+    return est
+
+
+def standard_normal_quantile_coverage(errors: np.ndarray, sigmas: np.ndarray, k: float = 2.0) -> float:
+    """Fraction of |error| <= k sigma (coverage of k-sigma intervals)."""
+    e, s = np.asarray(errors, float), np.asarray(sigmas, float)
+    ok = np.isfinite(e) & (s >= 0)
+    return float(np.mean(np.abs(e[ok]) <= k * s[ok])) if ok.any() else float("nan")

@@ -1,0 +1,249 @@
+"""Uncertainties at a fit's optimum: a Laplace posterior whose noise is the residuals' own,
+counted as spatially correlated, with the priors; correlations; what the image determines.
+
+With ``r`` the image residuals (loss units), ``J = dr/dv`` their Jacobian in the variables ``v``,
+``s^2`` the block noise variance of the residuals (``priors.block_noise_variance``: blocks weighted
+by the Jacobian's weight, so it is the noise where the parameters look, and residuals correlated
+within a block count once) and ``J_z`` the Jacobian of the priors' standardised residuals,
+
+    posterior precision   Lambda = J^T J / s^2 + J_z^T J_z,      Cov_v = Lambda^+
+    data-only precision   Lambda_d = J^T J / s^2                 (what the image alone says)
+
+mapped to physical values by the Jacobian of the transforms. A direction along which Lambda is
+singular is not identified (sigma = inf). For a prior's quantity q the *information fraction*
+``1 - var_post(q) / var_prior(q)`` says how much of its value the image determined (< 0.5: "not
+determined by the image: the value is the prior's"). Without a prior, a g with sigma > 0.1 is
+reported as not determined.
+
+Variables ``v`` (``uncertainty_params``):
+* ``global`` (default): the free scene-wide coordinates (g, albedo, extinction, sun, exposure, white
+  balance, sky scale, in the fit's unconstrained form) plus ``density_scale_log`` (every ball's
+  density times e^s) and ``size_scale_log`` (every radius times e^s), the balls' shapes and places
+  held at the optimum: a handful of Jacobian columns, and the g-density degeneracy (radiance mostly
+  a function of tau (1 - g)) is in it. Conditional on the shapes, so somewhat optimistic.
+* ``all``: every free parameter (one Jacobian column each).
+
+Derived: ``optical_thickness`` (median over the pixels with alpha > 0.5 of the optical depth along
+the camera rays) and ``log10_one_minus_albedo``, each with its sigma; ``correlations`` of g with the
+density scale, the albedo and the optical thickness.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+GLOBAL_GROUPS = ("g", "albedo", "extinction", "sun", "exposure", "white_balance", "sky_scale")
+
+
+class ReducedVariables:
+    """v -> u: the global coordinates of ``uncertainty_params = "global"`` (or the identity)."""
+
+    def __init__(self, params, base, u_star: torch.Tensor, mode: str):
+        self.params, self.base, self.mode = params, base, mode
+        self.u_star = u_star.detach().to(torch.float64)
+        names = params.names()
+        if mode == "all":
+            self.index = list(range(len(names)))
+            self.names = names
+            self.scales = []
+            return
+        sizes = params.group_sizes()
+        self.index, self.names, i = [], [], 0
+        for g, n in sizes.items():
+            if g in GLOBAL_GROUPS:
+                self.index += list(range(i, i + n))
+                self.names += names[i:i + n]
+            i += n
+        self.scales = [s for s, g in (("density_scale_log", "densities"), ("size_scale_log", "radii")) if g in sizes]
+        self.names = self.names + self.scales
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def v0(self) -> torch.Tensor:
+        return torch.cat([self.u_star[self.index], torch.zeros(len(self.scales), dtype=torch.float64)])
+
+    def u_of_v(self, v: torch.Tensor) -> torch.Tensor:
+        if self.mode == "all":
+            return v
+        k = len(self.index)
+        u = self.u_star.to(v.dtype).clone()
+        if k:
+            u = u.index_put((torch.tensor(self.index),), v[:k])
+        if not self.scales:
+            return u
+        state = self.params.unpack(u, self.base)
+        for j, name in enumerate(self.scales):
+            f = torch.exp(v[k + j])
+            if name == "density_scale_log":
+                state = state.with_balls(state.centres, state.radii, state.densities * f)
+            else:
+                state = state.with_balls(state.centres, state.radii * f, state.densities)
+        return self.params.pack(state).to(v.dtype)
+
+    def physical(self, v: torch.Tensor) -> torch.Tensor:
+        """Physical values in ``names`` order (the scales as their logs)."""
+        phys = self.params.physical_vector(self.u_of_v(v), self.base)
+        if self.mode == "all":
+            return phys
+        k = len(self.index)
+        return torch.cat([phys[self.index], v[k:]])
+
+
+def _pinv_psd(H: np.ndarray, rel: float = 1e-12):
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    cutoff = max(float(w.max()) if w.size else 0.0, 1e-300) * rel
+    keep = w > cutoff
+    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    null_weight = (V[:, ~keep] ** 2).sum(1) if (~keep).any() else np.zeros(H.shape[0])
+    return (V * inv) @ V.T, null_weight, w
+
+
+def _var(a: np.ndarray, cov: np.ndarray, null_weight: np.ndarray, V_null=None) -> float:
+    """a^T Cov a, inf when a has weight along an unidentified direction."""
+    return float(a @ cov @ a)
+
+
+def optical_thickness_fn(objective, red: ReducedVariables):
+    """v -> median optical depth along the camera rays over the pixels with alpha > 0.5."""
+    def f(v):
+        state = objective.params.unpack(red.u_of_v(v), objective.base)
+        _, alpha, out = objective.model.render(state, objective.data.width, objective.data.height,
+                                               objective.data.level, objective.resolution)
+        if out is None:
+            return v.sum() * 0.0
+        T = out.transmittance.to(torch.float64)
+        tau = -torch.log(torch.clamp(T, min=1e-300))
+        sel = tau > math.log(2.0)
+        return torch.median(tau[sel]) if bool(sel.any()) else tau.sum() * 0.0
+    return f
+
+
+def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: int = 8) -> dict:
+    """Posterior 1-sigma of the variables, derived quantities, correlations and determination
+    statements at u (see the module docstring). Returns {name: {value, sigma, ...}, "_meta": {...}}."""
+    from cloudfit.fit.jax_bridge import TorchFunction
+    from cloudfit.fit.losses import Objective
+    from cloudfit.fit.priors import block_noise_variance, block_sums, level_block
+
+    obj = objective
+    if not obj.least_squares:
+        obj = Objective(objective.model, objective.params, objective.base, objective.data, {"l2": 1.0},
+                        objective.resolution, 0.0, None, priors=objective.priors, prior_weight=objective.prior_weight)
+    red = ReducedVariables(obj.params, obj.base, u, mode)
+    n_img, n_ridge = obj.num_image_residuals(), obj.num_ridge_residuals()
+    priors = obj.priors
+    n_pr = len(priors)
+
+    def res_fn(v):  # image residuals, ridge, unweighted prior z
+        uu = red.u_of_v(v)
+        img, _ = obj.image(uu)
+        return torch.cat([obj.loss_fn.residuals(img).to(v.dtype), obj._reg(uu), obj.prior_z(uu)])
+
+    P = red.size
+    N = n_img + n_ridge + n_pr
+    v0 = red.v0()
+    tf = TorchFunction(res_fn, P, N, dtype=torch.float64)
+    r = tf.value(v0.numpy())
+    J = tf.jacobian(v0.numpy())
+    Ji, Jr, Jz = J[:n_img], J[n_img:n_img + n_ridge], J[n_img + n_ridge:]
+    data = obj.data
+    T = n_img // data.image.numel()
+    H_, W_, C_ = data.image.shape
+    r_img = torch.as_tensor(r[:n_img]).reshape(T, H_, W_, C_)
+    # leverage of every pixel: sum over the columns of J_ip^2 / |J_p|^2
+    col = np.maximum((Ji ** 2).sum(0), 1e-300)
+    lev = torch.as_tensor(((Ji ** 2) / col).sum(1)).reshape(T, H_, W_, C_)
+    b = level_block(block_px, data.level)
+    lev_b = block_sums(lev, b)
+    noise = block_noise_variance(r_img, data.weight, b, lev_b if bool((lev_b > 0).any()) else None)
+    s2 = max(noise["variance"], 1e-300)
+    s2_iid = max(noise["iid_variance"], 1e-300)
+    H_data = Ji.T @ Ji + Jr.T @ Jr
+    H_prior = Jz.T @ Jz if n_pr else np.zeros((P, P))
+    cov_v, null_w, eig = _pinv_psd(H_data / s2 + H_prior)
+    cov_d, null_d, _ = _pinv_psd(H_data / s2)
+    cov_iid, _, _ = _pinv_psd(H_data / s2_iid + H_prior)
+
+    vt = v0.clone()
+    D = torch.autograd.functional.jacobian(red.physical, vt).numpy()
+    phys = red.physical(vt).detach().numpy()
+
+    def sig(a, cov, nw):
+        return float("inf") if float((a ** 2) @ nw) > 1e-2 * float(a @ a) else math.sqrt(max(float(a @ cov @ a), 0.0))
+
+    out: dict = {}
+    for i, n in enumerate(red.names):
+        a = D[i]
+        out[n] = dict(value=float(phys[i]), sigma=sig(a, cov_v, null_w), sigma_iid=sig(a, cov_iid, null_w),
+                      sigma_image_only=sig(a, cov_d, null_d))
+    # derived quantities: gradients in v
+    derived = {}
+    if "albedo" in obj.params.free:
+        def q_alb(v):
+            s = obj.params.unpack(red.u_of_v(v), obj.base)
+            return torch.log10(torch.clamp(1.0 - s.albedo.to(torch.float64), min=1e-12))
+        derived["log10_one_minus_albedo"] = q_alb
+    if "densities" in obj.params.free or "extinction" in obj.params.free:
+        derived["optical_thickness"] = optical_thickness_fn(obj, red)
+    grads = {}
+    for name, f in derived.items():
+        x = v0.clone().requires_grad_(True)
+        val = f(x)
+        (gr,) = torch.autograd.grad(val, x, allow_unused=True)
+        a = np.zeros(P) if gr is None else gr.detach().numpy()
+        grads[name] = a
+        out[name] = dict(value=float(val.detach()), sigma=sig(a, cov_v, null_w), sigma_iid=sig(a, cov_iid, null_w),
+                         sigma_image_only=sig(a, cov_d, null_d), derived=True)
+    # correlations of g
+    corr = {}
+    if "g" in red.names:
+        ag = D[red.names.index("g")]
+        others = {}
+        if "density_scale_log" in red.names:
+            others["density_scale_log"] = D[red.names.index("density_scale_log")]
+        elif "densities" in obj.params.free:
+            idx = [i for i, n in enumerate(red.names) if n.endswith(".density")]
+            others["mean_log_density"] = (D[idx] / np.maximum(np.abs(phys[idx]), 1e-12)[:, None]).mean(0)
+        for k in ("log10_one_minus_albedo", "optical_thickness"):
+            if k in grads:
+                others[k] = grads[k]
+        for k, a in others.items():
+            den = math.sqrt(max(float(ag @ cov_v @ ag), 1e-300) * max(float(a @ cov_v @ a), 1e-300))
+            corr[f"g~{k}"] = float(ag @ cov_v @ a) / den
+    # what the image determines
+    determination = {}
+    for p in priors:
+        if p.quantity == "g":
+            a = D[red.names.index("g")] if "g" in red.names else None
+        elif p.quantity == "log10_one_minus_albedo":
+            a = grads.get("log10_one_minus_albedo")
+        else:
+            a = D[red.names.index("exposure")] if "exposure" in red.names else None
+        if a is None:
+            continue
+        vpost = float(a @ cov_v @ a)
+        frac = 1.0 - vpost / p.sigma ** 2
+        determination[p.quantity] = dict(
+            information_fraction=frac, prior=p.to_json(),
+            statement=("determined by the image" if frac >= 0.9 else
+                       "partly determined by the image (the prior contributes)" if frac >= 0.5 else
+                       "not determined by the image: the value is the prior's"))
+    if not any(p.quantity == "g" for p in priors) and "g" in out:
+        sd = out["g"]["sigma_image_only"]
+        determination["g"] = dict(sigma_image_only=sd, statement="determined by the image" if sd <= 0.03 else
+                                  "partly determined by the image" if sd <= 0.1 else
+                                  "not determined by the image (sigma > 0.1; a prior is needed: priors = true)")
+    out["_meta"] = dict(
+        method="Laplace posterior: Cov = (J^T J / s^2 + J_z^T J_z)^+ with s^2 the block noise variance of the residuals "
+               f"({b} px blocks, weighted by the Jacobian's weight) and J_z the priors'; variables: {mode}",
+        variables=mode, noise=noise, residual_variance=s2, dof=max(n_img - P, 1),
+        jtj_condition=float(eig.max() / max(eig.min(), 1e-300)) if eig.size else float("nan"),
+        unidentified_directions=int((eig <= max(eig.max(), 1e-300) * 1e-12).sum()) if eig.size else 0,
+        jacobian_shape=[int(N), int(P)], bridge_stats=dict(tf.stats), correlations=corr,
+        determination=determination, priors=[p.to_json() for p in priors])
+    return out

@@ -1,0 +1,122 @@
+"""Fits judged on targets another renderer made: the acceptance set of
+experiments/acceptance_targets.py (Mitsuba 3 volpath), fitted with ``cloudfit fit``'s defaults (the
+full model: diffusion for orders >= 2 and 6 sky elements; the water-cloud priors; uncertainties from
+the Laplace posterior with block-correlated noise), single view, g free.
+
+Per target: recovered optical thickness along the view, g, log10(1 - albedo) with their sigmas and
+whether the truth lies within 2 sigma; the fit's cloud relative RMSE against the target's own noise
+floor, both per pixel and on 4x4-pixel blocks (the floor from the two independent Mitsuba halves:
+RMS((a - b) / 2) / RMS(target), the noise of their mean); balls; time. Summary: coverage of every
+reported parameter. Fits are resumable: a finished target's row is kept in out/acceptance/<seed>/.
+
+    python experiments/fit_acceptance.py [seed ...]       # fit (default: every target made)
+    python experiments/fit_acceptance.py --table          # collect -> docs/data/fit_acceptance.csv
+
+One torch thread per process (run two processes for two cores).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cloudfit.fit import FitOptions, fit, load_target  # noqa: E402
+
+SET = ROOT / "out" / "acceptance"
+OUT = ROOT / "docs" / "data" / "fit_acceptance.csv"
+
+
+def blocks(img, b=4):
+    H, W = img.shape[0] // b * b, img.shape[1] // b * b
+    return img[:H, :W].reshape(H // b, b, W // b, b, -1).mean(axis=(1, 3))
+
+
+def rel_rmse(x, ref):
+    return float(np.sqrt(np.mean((x - ref) ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-30))
+
+
+def fit_one(d: Path, options: FitOptions) -> dict:
+    truth = json.loads((d / "truth.json").read_text())
+    target = load_target(d / "target.exr", scene=d / "scene.toml")
+    t0 = time.perf_counter()
+    res = fit(target, options, outdir=d / "fit", progress=False)
+    dt = time.perf_counter() - t0
+    halves = np.load(d / "halves.npz")
+    a, b = halves["a"], halves["b"]
+    img, fit_img = target.image, res.fit_image
+    cloud = target.alpha > 0.5 if target.alpha is not None else target.cloud
+    cb = blocks(cloud[..., None].astype(float))[..., 0] > 0.99
+    row = dict(seed=truth["seed"], phase=truth["phase"], geometry=truth["geometry"], sky=truth["sky"],
+               tau_true=truth["optical_thickness"], g_true=truth["g"],
+               log10_1ma_true=float(np.log10(truth["one_minus_albedo"])), status=res.status.name,
+               balls=res.num_balls, true_balls=truth["n_balls"], time_s=dt)
+    u = res.uncertainty
+    for key, name, true in (("optical_thickness", "tau", truth["optical_thickness"]), ("g", "g", truth["g"]),
+                            ("log10_one_minus_albedo", "log10_1ma", row["log10_1ma_true"])):
+        p = u.get(key, {})
+        v, s = p.get("value", float("nan")), p.get("sigma", float("nan"))
+        row[f"{name}_fit"], row[f"{name}_sigma"] = v, s
+        row[f"{name}_sigma_iid"] = p.get("sigma_iid", float("nan"))
+        row[f"{name}_covered"] = bool(abs(v - true) <= 2 * s) if np.isfinite(v) and np.isfinite(s) else False
+    row["tau_rel_error"] = row["tau_fit"] / row["tau_true"] - 1.0
+    det = u.get("_meta", {}).get("determination", {})
+    row["g_statement"] = det.get("g", {}).get("statement", "")
+    row["g_information"] = det.get("g", {}).get("information_fraction", float("nan"))
+    row["corr_g_tau"] = u.get("_meta", {}).get("correlations", {}).get("g~optical_thickness", float("nan"))
+    row["cloud_rel_rmse_px"] = rel_rmse(fit_img[cloud], img[cloud])
+    row["noise_floor_px"] = rel_rmse(0.5 * (a - b)[cloud], img[cloud]) if cloud.any() else float("nan")
+    B, Ba, Bb, Bf = blocks(img), blocks(a), blocks(b), blocks(fit_img)
+    row["cloud_rel_rmse_4x4"] = rel_rmse(Bf[cb], B[cb])
+    row["noise_floor_4x4"] = rel_rmse(0.5 * (Ba - Bb)[cb], B[cb])
+    row["rmse_over_floor_4x4"] = row["cloud_rel_rmse_4x4"] / max(row["noise_floor_4x4"], 1e-30)
+    row["mean_bias"] = float(fit_img[cloud].mean() / img[cloud].mean() - 1.0)
+    (d / "acceptance_row.json").write_text(json.dumps(row, indent=1))
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    return row
+
+
+def table() -> None:
+    rows = [json.loads(p.read_text()) for p in sorted(SET.glob("seed*/acceptance_row.json"))]
+    if not rows:
+        print("no fitted targets")
+        return
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    with open(OUT, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
+    n = len(rows)
+    for name in ("tau", "g", "log10_1ma"):
+        cov = np.mean([r[f"{name}_covered"] for r in rows])
+        print(f"{name}: 2-sigma coverage {cov:.0%} of {n}")
+    print(f"tau within 10 %: {sum(abs(r['tau_rel_error']) < 0.1 for r in rows)}/{n}; "
+          f"cloud RMSE (4x4 blocks) within 1.5x the noise floor: {sum(r['rmse_over_floor_4x4'] <= 1.5 for r in rows)}/{n}; "
+          f"|g error| < 0.03: {sum(abs(r['g_fit'] - r['g_true']) < 0.03 for r in rows)}/{n}")
+
+
+def main() -> None:
+    if "--table" in sys.argv:
+        table()
+        return
+    torch.set_num_threads(1)
+    seeds = [int(a) for a in sys.argv[1:]] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
+    opts = FitOptions(time_limit_s=1200)
+    for s in seeds:
+        d = SET / f"seed{s}"
+        if (d / "acceptance_row.json").is_file() or not (d / "truth.json").is_file():
+            continue
+        fit_one(d, opts)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,110 @@
+"""Priors, the block noise estimate and the posterior: analytic cases and tiny fits whose answer is
+known (a prior much narrower than the data pins the value and is reported as the prior's; a very
+wide one leaves the image to decide)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cloudfit.fit import FitOptions, fit, render_scene_target
+from cloudfit.fit.params import ELEV_MAX, CloudState, FitParameters
+from cloudfit.fit.priors import Prior, block_noise_variance, build_priors, level_block
+from cloudfit.fit.targets import random_cloud_scene
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def test_block_noise_of_independent_residuals_is_their_variance():
+    gen = torch.Generator().manual_seed(0)
+    r = 0.3 * torch.randn(1, 64, 64, 3, generator=gen, dtype=torch.float64)
+    est = block_noise_variance(r, torch.ones(64, 64, dtype=torch.float64), 8)
+    assert est["iid_variance"] == pytest.approx(0.09, rel=0.05)
+    assert est["variance"] == pytest.approx(0.09, rel=0.25)  # 64 blocks: the block estimate is noisier
+    assert est["blocks"] == 64
+
+
+def test_block_noise_counts_a_block_of_equal_residuals_once():
+    """Residuals equal within each 8x8 block (all three channels): E[S^2]/n = n sigma^2, i.e. the
+    192 entries of a block carry one residual's information."""
+    gen = torch.Generator().manual_seed(1)
+    e = 0.1 * torch.randn(8, 8, generator=gen, dtype=torch.float64)
+    r = e.repeat_interleave(8, 0).repeat_interleave(8, 1)[None, ..., None].expand(1, 64, 64, 3)
+    est = block_noise_variance(r, torch.ones(64, 64, dtype=torch.float64), 8)
+    iid = float((r ** 2).mean())
+    assert est["iid_variance"] == pytest.approx(iid, rel=1e-9)
+    assert est["variance"] == pytest.approx(192 * iid, rel=1e-9)
+    assert est["inflation"] == pytest.approx(192, rel=1e-9)
+
+
+def test_block_noise_ignores_unweighted_pixels():
+    r = torch.zeros(1, 16, 16, 3, dtype=torch.float64)
+    r[0, :8, :8] = 0.5
+    w = torch.zeros(16, 16, dtype=torch.float64)
+    w[:8, :8] = 1.0
+    est = block_noise_variance(r, w, 8)
+    assert est["blocks"] == 1 and est["iid_variance"] == pytest.approx(0.25)
+    assert level_block(8, 0) == 8 and level_block(8, 2) == 2 and level_block(8, 5) == 1
+
+
+def test_sun_above_horizon_bound_holds_for_any_step():
+    t = lambda v: torch.tensor(float(v), dtype=torch.float64)  # noqa: E731
+    state = CloudState(torch.zeros(1, 3, dtype=torch.float64), torch.tensor([0.3], dtype=torch.float64),
+                       torch.tensor([1.0], dtype=torch.float64), t(0.8), t(0.99), t(30.0), t(30.0), t(120.0), t(0.0),
+                       torch.zeros(2, dtype=torch.float64), t(1.0))
+    p = FitParameters.for_state(("sun",), state, elevation_min=0.5)
+    u = p.pack(state)
+    assert float(p.unpack(u, state).sun_elevation_deg) == pytest.approx(30.0, abs=1e-9)
+    for x in (-1e3, -5.0, 0.0, 5.0, 1e3):
+        el = float(p.unpack(torch.tensor([x, 0.0], dtype=torch.float64), state).sun_elevation_deg)
+        assert 0.5 <= el <= ELEV_MAX
+    # the default (no bound) is the old map 89.5 tanh(u)
+    q = FitParameters.for_state(("sun",), state)
+    assert float(q.unpack(torch.tensor([0.3, 0.0], dtype=torch.float64), state).sun_elevation_deg) == \
+        pytest.approx(ELEV_MAX * math.tanh(0.3), rel=1e-12)
+
+
+def test_priors_follow_the_options():
+    st = CloudState(torch.zeros(0, 3), torch.zeros(0), torch.zeros(0), torch.tensor(0.7), torch.tensor(0.999),
+                    torch.tensor(30.0), torch.tensor(30.0), torch.tensor(0.0), torch.tensor(1.5), torch.zeros(2),
+                    torch.tensor(1.0))
+    ps = build_priors(FitOptions(), ("g", "albedo", "exposure"), st, "photo")
+    assert [p.quantity for p in ps] == ["g", "log10_one_minus_albedo", "exposure_stops"]
+    assert ps[2].mean == pytest.approx(1.5)
+    assert build_priors(FitOptions(priors=False), ("g", "albedo"), st, "render") == []
+    assert [p.quantity for p in build_priors(FitOptions(), ("g", "albedo", "exposure"), st, "render")] == \
+        ["g", "log10_one_minus_albedo"]
+    assert float(Prior("log10_one_minus_albedo", -3.0, 0.5).residual(st)) == pytest.approx((-3.0 + 3.0) / 0.5, abs=1e-4)
+    with pytest.raises(Exception, match="prior_g"):
+        FitOptions(prior_g=[0.85, 0.0])
+
+
+def _tiny():
+    return render_scene_target(random_cloud_scene(2, n_balls=2, size=24, resolution=16), name="tiny2")
+
+
+def test_a_narrow_prior_pins_g_and_is_reported_as_the_prior():
+    """With prior sigma 0.002 around 0.5 (truth 0.727) the fit keeps g at 0.5, its sigma is at most
+    the prior's, and the report says the image did not determine it; with sigma 10 the image
+    decides: g moves towards the truth and the information fraction is ~1."""
+    t = _tiny()
+    base = dict(levels=1, iters=[25, 10], max_balls=4, model="scene", g_init=0.5, checkpoint_every=0)
+    narrow = fit(t, FitOptions(prior_g=[0.5, 0.002], **base), progress=False)
+    assert abs(float(narrow.state.g) - 0.5) < 0.005
+    assert narrow.uncertainty["g"]["sigma"] <= 0.0021
+    det = narrow.uncertainty["_meta"]["determination"]["g"]
+    assert det["information_fraction"] < 0.5 and "not determined" in det["statement"]
+    wide = fit(t, FitOptions(prior_g=[0.5, 10.0], **base), progress=False)
+    det = wide.uncertainty["_meta"]["determination"]["g"]
+    assert det["information_fraction"] > 0.99 and det["statement"] == "determined by the image"
+    assert abs(float(wide.state.g) - t.truth["g"]) < abs(0.5 - t.truth["g"]) - 0.1
+    # the posterior sigma with a prior never exceeds the image-only one
+    assert wide.uncertainty["g"]["sigma"] <= wide.uncertainty["g"]["sigma_image_only"] * (1 + 1e-9)
+    assert math.isfinite(wide.uncertainty["optical_thickness"]["value"])
+    assert -1.0 <= wide.uncertainty["_meta"]["correlations"]["g~density_scale_log"] <= 1.0
