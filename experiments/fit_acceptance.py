@@ -40,26 +40,40 @@ def blocks(img, b=4):
     return img[:H, :W].reshape(H // b, b, W // b, b, -1).mean(axis=(1, 3))
 
 
+def rms(x):
+    return float(np.sqrt(np.mean(np.asarray(x) ** 2)))
+
+
 def rel_rmse(x, ref):
     return float(np.sqrt(np.mean((x - ref) ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-30))
 
 
-def fit_one(d: Path, options: FitOptions) -> dict:
+def fit_one(d: Path, options: FitOptions) -> None:
+    target = load_target(d / "target.exr", scene=d / "scene.toml")
+    if not (d / "fit" / "report.json").is_file() or (d / "fit" / "checkpoint.pt").is_file():
+        fit(target, options, outdir=d / "fit", resume=True, progress=False)
+    row = score(d)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+
+
+def score(d: Path) -> dict:
+    """The row of a fitted target, from its outputs (fit/report.json, fit/fit.exr)."""
+    from cloudfit.imageio import read_exr
+
     truth = json.loads((d / "truth.json").read_text())
     target = load_target(d / "target.exr", scene=d / "scene.toml")
-    t0 = time.perf_counter()
-    res = fit(target, options, outdir=d / "fit", progress=False)
-    dt = time.perf_counter() - t0
+    rep = json.loads((d / "fit" / "report.json").read_text())
+    fit_img = read_exr(d / "fit" / "fit.exr")["RGB"].astype(np.float64)
     halves = np.load(d / "halves.npz")
     a, b = halves["a"], halves["b"]
-    img, fit_img = target.image, res.fit_image
+    img = target.image
     cloud = target.alpha > 0.5 if target.alpha is not None else target.cloud
     cb = blocks(cloud[..., None].astype(float))[..., 0] > 0.99
     row = dict(seed=truth["seed"], phase=truth["phase"], geometry=truth["geometry"], sky=truth["sky"],
                tau_true=truth["optical_thickness"], g_true=truth["g"],
-               log10_1ma_true=float(np.log10(truth["one_minus_albedo"])), status=res.status.name,
-               balls=res.num_balls, true_balls=truth["n_balls"], time_s=dt)
-    u = res.uncertainty
+               log10_1ma_true=float(np.log10(truth["one_minus_albedo"])), status=rep["status"],
+               balls=rep["balls"], true_balls=truth["n_balls"], time_s=rep["time_s"])
+    u = rep["parameters"]
     for key, name, true in (("optical_thickness", "tau", truth["optical_thickness"]), ("g", "g", truth["g"]),
                             ("log10_one_minus_albedo", "log10_1ma", row["log10_1ma_true"])):
         p = u.get(key, {})
@@ -68,24 +82,28 @@ def fit_one(d: Path, options: FitOptions) -> dict:
         row[f"{name}_sigma_iid"] = p.get("sigma_iid", float("nan"))
         row[f"{name}_covered"] = bool(abs(v - true) <= 2 * s) if np.isfinite(v) and np.isfinite(s) else False
     row["tau_rel_error"] = row["tau_fit"] / row["tau_true"] - 1.0
-    det = u.get("_meta", {}).get("determination", {})
+    meta = rep.get("uncertainty_method", {})
+    det = meta.get("determination", {})
     row["g_statement"] = det.get("g", {}).get("statement", "")
     row["g_information"] = det.get("g", {}).get("information_fraction", float("nan"))
-    row["corr_g_tau"] = u.get("_meta", {}).get("correlations", {}).get("g~optical_thickness", float("nan"))
+    row["corr_g_tau"] = meta.get("correlations", {}).get("g~optical_thickness", float("nan"))
+    noise = 0.5 * (a - b)
     row["cloud_rel_rmse_px"] = rel_rmse(fit_img[cloud], img[cloud])
-    row["noise_floor_px"] = rel_rmse(0.5 * (a - b)[cloud], img[cloud]) if cloud.any() else float("nan")
-    B, Ba, Bb, Bf = blocks(img), blocks(a), blocks(b), blocks(fit_img)
+    row["noise_floor_px"] = rms(noise[cloud]) / rms(img[cloud])
+    B, Bn, Bf = blocks(img), blocks(noise), blocks(fit_img)
     row["cloud_rel_rmse_4x4"] = rel_rmse(Bf[cb], B[cb])
-    row["noise_floor_4x4"] = rel_rmse(0.5 * (Ba - Bb)[cb], B[cb])
+    row["noise_floor_4x4"] = rms(Bn[cb]) / rms(B[cb])
     row["rmse_over_floor_4x4"] = row["cloud_rel_rmse_4x4"] / max(row["noise_floor_4x4"], 1e-30)
+    # the fit's own error with the target's noise subtracted in quadrature (blocks)
+    row["model_error_4x4"] = float(np.sqrt(max(row["cloud_rel_rmse_4x4"] ** 2 - row["noise_floor_4x4"] ** 2, 0.0)))
     row["mean_bias"] = float(fit_img[cloud].mean() / img[cloud].mean() - 1.0)
     (d / "acceptance_row.json").write_text(json.dumps(row, indent=1))
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
     return row
 
 
 def table() -> None:
-    rows = [json.loads(p.read_text()) for p in sorted(SET.glob("seed*/acceptance_row.json"))]
+    rows = [score(p.parent.parent) for p in sorted(SET.glob("seed*/fit/report.json"), key=lambda p: int(p.parent.parent.name[4:]))
+            if not (p.parent / "checkpoint.pt").is_file()]
     if not rows:
         print("no fitted targets")
         return
@@ -110,10 +128,11 @@ def main() -> None:
         return
     torch.set_num_threads(1)
     seeds = [int(a) for a in sys.argv[1:]] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
-    opts = FitOptions(time_limit_s=1200)
+    # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
+    opts = FitOptions(time_limit_s=1200, poor_fit_rmse=0.0)
     for s in seeds:
         d = SET / f"seed{s}"
-        if (d / "acceptance_row.json").is_file() or not (d / "truth.json").is_file():
+        if not (d / "truth.json").is_file():
             continue
         fit_one(d, opts)
 

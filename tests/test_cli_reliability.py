@@ -144,3 +144,19 @@ def test_values_that_overflow_are_refused_before_rendering(tmp_path, capsys, ove
     code, err, _ = _run(capsys, "render", "--preset", "cumulus", "-o", str(out), "--set", override)
     assert code == 2 and len(err) == 1 and key.split(".")[1] in err[0], err
     assert not out.exists()
+
+
+def test_exr_target_without_its_scene_is_refused(tmp_path, capsys):
+    """An EXR (a render) without --scene was silently fitted as a photo with a default camera."""
+    import numpy as np
+
+    from cloudfit.imageio import write_exr
+
+    img = np.full((16, 16, 3), 0.05, np.float32)
+    img[4:12, 4:12] = 0.5
+    write_exr(tmp_path / "t.exr", img)
+    code, err, _ = _run(capsys, "fit", str(tmp_path / "t.exr"), "-o", str(tmp_path / "o"), "--quiet")
+    assert code == 2 and len(err) == 1 and "--scene" in err[0] and "--kind photo" in err[0], err
+    from cloudfit.fit import load_target
+
+    assert load_target(tmp_path / "t.exr", kind="photo").kind == "photo"  # explicitly asked for: allowed

@@ -132,7 +132,7 @@ def build_model(target: Target, options: FitOptions):
                        margin_voxels=float(margin), background=background, background_images=bgs,
                        sun_free="sun" in free, dtype=dtype)
     z = torch.zeros(0, dtype=torch.float64)
-    base = CloudState(torch.zeros(0, 3, dtype=torch.float64), z, z, t(options.g_init), t(options.albedo_init),
+    base = CloudState(torch.zeros(0, 3, dtype=torch.float64), z, z, t(options.initial_g()), t(options.albedo_init),
                       t(extinction), t(el), t(az), t(0.0), torch.zeros(2, dtype=torch.float64), t(1.0))
     return model, base, free
 
@@ -355,6 +355,13 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         return Objective(model, params, state, levels_data[stage_level(stage)], options.loss, stage_resolution(stage),
                          options.reg_weight, u_prior, options.log_eps, priors=priors, prior_weight=prior_weight)
 
+    def stage_free(stage):
+        """The free groups of a stage: g and albedo only at full size unless optics_in_coarse_stages."""
+        if options.optics_in_coarse_stages or stage == n_stages - 1:
+            return free
+        held = tuple(g for g in free if g not in ("g", "albedo"))
+        return held or free
+
     elevation_min = 0.5 if (options.priors and options.sun_above_horizon and "sun" in free) else -89.5
     param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
     priors: list = []
@@ -432,7 +439,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                 prior_weight = float(ck.get("prior_weight", 0.0))
                 objective = objective_for(state, params, stage, u_prior, prior_weight)
             else:
-                params = FitParameters.for_state(free, state, **param_kw)
+                params = FitParameters.for_state(stage_free(stage), state, **param_kw)
                 u_prior = params.pack(state)
                 stage_loss0 = None
                 objective = objective_for(state, params, stage, u_prior)

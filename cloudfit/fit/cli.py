@@ -1,8 +1,8 @@
 """``cloudfit fit [TARGET] [-o OUTDIR] [--scene SCENE.toml] [--mask MASK.png] [--solver ...] [--resume]``.
 
-With no TARGET a built-in synthetic target is fitted (a random 7-ball cloud rendered at 80x80
-with a known camera and sun; about a minute on 2 CPU cores) and the recovered g / albedo are
-printed next to the truth."""
+With no TARGET a built-in synthetic target is fitted (a random 7-ball cloud with water-cloud optics,
+rendered with the full model at 64x64 with a known camera and sun) and the recovered g / albedo
+are printed next to the truth."""
 
 from __future__ import annotations
 
@@ -35,6 +35,10 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUTDIR/checkpoint.pt")
     p.add_argument("--seed", type=int, help="seed of the built-in target (default 3)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--batch", metavar="FOLDER_OR_LIST", help="fit every image of a folder (or listed in a text file) into "
+                                                            "OUTDIR/<name>/, resumable, with OUTDIR/summary.csv")
+    p.add_argument("--workers", type=int, default=1, help="--batch: local processes (default 1)")
+    p.add_argument("--ray", metavar="ADDRESS", help="--batch: run the fits as Ray tasks ('local' starts a local Ray)")
 
 
 def _options_from_args(args):
@@ -79,12 +83,26 @@ def fit_command(args) -> int:
     opts = _options_from_args(args)
     out = Path(args.output)
     check_writable(out / "report.json", "fit output directory")
+    if getattr(args, "batch", None):
+        from cloudfit.fit.batch import run_batch
+
+        if args.target or args.scene or args.mask:
+            raise CloudfitInputError("--batch takes its targets from the folder or list", key="--batch",
+                                     expected="no TARGET, --scene or --mask (put NAME.toml / NAME.mask.png beside NAME.exr)",
+                                     got=args.target or args.scene or args.mask)
+        if args.workers < 1:
+            raise CloudfitInputError("invalid value", key="--workers", expected=">= 1", got=args.workers)
+        rows = run_batch(args.batch, out, opts, workers=args.workers, ray_address=args.ray,
+                         log=lambda m: print(m, file=sys.stderr))
+        ok = sum(r["exit_code"] == 0 for r in rows)
+        print(f"batch: {ok}/{len(rows)} fits succeeded; summary in {out}/summary.csv; total {time.perf_counter() - t0:.1f} s")
+        return 0 if ok == len(rows) else 3
     if args.target is None:
         if args.scene or args.mask:
             raise CloudfitInputError("--scene/--mask need a TARGET", key="TARGET", expected="a target image", got=None)
         seed = 3 if args.seed is None else args.seed
         print(f"[cloudfit] no TARGET: fitting the built-in synthetic target (random 7-ball cloud, seed {seed}, "
-              f"80x80, known camera and sun)", file=sys.stderr)
+              f"64x64, water-cloud optics, full model, known camera and sun)", file=sys.stderr)
         target = builtin_target(seed)
     else:
         target = load_target(args.target, scene=args.scene, mask=args.mask, max_size=opts.max_size, kind=args.kind)

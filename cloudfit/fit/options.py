@@ -57,7 +57,8 @@ class FitOptions:
     prior_albedo: list = field(default_factory=lambda: [-3.5, 0.75], metadata=_meta("[mean, sigma] of the Gaussian prior on log10(1 - albedo): water clouds in visible light, albedo 0.99-0.99999 at 2 sigma"))
     prior_exposure_sigma: float = field(default=2.0, metadata=_meta("photos: sigma (stops) of the prior on the exposure around its initial least-squares estimate (0 = none)", min=0.0))
     sun_above_horizon: bool = field(default=True, metadata=_meta("with priors: a fitted sun stays 0.5-89.5 deg above the horizon"))
-    g_init: float = field(default=0.7, metadata=_meta("initial asymmetry g", min=-0.98, max=0.98))
+    g_init: float | None = field(default=None, metadata=_meta("initial asymmetry g (default: the prior's mean with priors, else 0.7)", min=-0.98, max=0.98))
+    optics_in_coarse_stages: bool = field(default=False, metadata=_meta("fit g and albedo in the coarse stages too (default: held at their initial values until the full-size stage, where the image's noise is measured; in the coarse stages the shape misfit is model error that g absorbed: a Mitsuba target's g went from 0.84 to 0.73)"))
     albedo_init: float = field(default=0.999, metadata=_meta("initial albedo", min=0.01, max=0.99999))
     albedo_min: float = field(default=0.9, metadata=_meta("lower bound of a fitted albedo (water clouds in visible light: 0.99-0.99999; with single scattering the albedo trades off against g, and unbounded fits drifted to 0.7-0.8)", min=0.0, max=0.999))
     depth_km: float | None = field(default=None, metadata=_meta("initial ball depth (default: camera to look_at; photos: photo_distance_km)", min=0.0, min_exclusive=True))
@@ -94,7 +95,7 @@ class FitOptions:
             v = getattr(self, f.name)
             m = f.metadata
             if v is None:
-                if f.default is not None:
+                if f.default is not None or f.default_factory is not dataclasses.MISSING:
                     raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}", expected="a value", got=None)
                 continue
             if "choices" in m and v not in m["choices"]:
@@ -234,6 +235,11 @@ class FitOptions:
         # LM needs the full Jacobian (one JVP per parameter) every step: affordable with single
         # scattering (~7 s per step at 80^2), not with the full model (~21 s per step)
         return "lm" if (self.solver == "adam" and lsq and self.levels > 0 and self.model != "full") else self.solver
+
+    def initial_g(self) -> float:
+        if self.g_init is not None:
+            return float(self.g_init)
+        return float(self.prior_g[0]) if self.priors else 0.7
 
     def free_groups(self, kind: str) -> tuple[str, ...]:
         if self.free == "auto":

@@ -189,7 +189,8 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
     Args:
         path: .exr (linear; RGB(A)), .png or .jpg/.jpeg (sRGB-decoded to linear).
         scene: scene TOML (or a SceneConfig) giving camera, sun, sky and render settings of a render
-            target (its metaballs are ignored). Without it the target is treated as a photo.
+            target (its metaballs are ignored). Without it a PNG/JPEG is treated as a photo and an EXR
+            is refused (unless ``kind = "photo"``).
         mask: optional mask image overriding the automatic cloud/sky mask.
         max_size: photos are area-downsampled to at most this many pixels on the longer edge.
         kind: "auto" (render if a scene is given, else photo), "render" or "photo".
@@ -224,6 +225,10 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
     if scene is not None:
         cfg = scene if isinstance(scene, SceneConfig) else load_scene(scene)
     if kind == "auto":
+        if cfg is None and p.suffix.lower() == ".exr":  # an HDR render is almost never a photo
+            raise CloudfitInputError("an EXR target needs the scene it was rendered with", file=str(p), key="--scene",
+                                     expected="--scene SCENE.toml (camera, sun, sky)", got=None,
+                                     fix="give --scene, or --kind photo to fit the EXR as a photo with a default camera")
         kind = "render" if cfg is not None else "photo"
     if kind not in ("render", "photo"):
         raise CloudfitInputError("unknown target kind", key="--kind", expected="auto, render or photo", got=kind)
