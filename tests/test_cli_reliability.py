@@ -160,3 +160,20 @@ def test_exr_target_without_its_scene_is_refused(tmp_path, capsys):
     from cloudfit.fit import load_target
 
     assert load_target(tmp_path / "t.exr", kind="photo").kind == "photo"  # explicitly asked for: allowed
+
+
+def test_blank_and_skyless_photos_get_one_line(tmp_path, capsys):
+    """An all-black photo ran 200 s to 'RMSE 4e29 %', an all-white one was fitted with exit 0; a
+    frame with no sky (all 'cloud') cannot give the fit its background: each is one line, exit 2."""
+    import numpy as np
+    from PIL import Image
+
+    for name, value in (("black", 0), ("white", 255)):
+        Image.fromarray(np.full((40, 50, 3), value, np.uint8)).save(tmp_path / f"{name}.png")
+        code, err, _ = _run(capsys, "fit", str(tmp_path / f"{name}.png"), "-o", str(tmp_path / name), "--quiet")
+        assert code == 2 and len(err) == 1 and "blank" in err[0], err
+    rng = np.random.default_rng(0)
+    grey = (200 + 40 * rng.random((40, 50, 1))).repeat(3, 2).astype(np.uint8)  # bright, grey, no blue anywhere
+    Image.fromarray(grey).save(tmp_path / "grey.png")
+    code, err, _ = _run(capsys, "fit", str(tmp_path / "grey.png"), "-o", str(tmp_path / "g"), "--quiet")
+    assert code == 2 and len(err) == 1 and "no sky" in err[0] and "--mask" in err[0], err

@@ -71,7 +71,15 @@ def fit_render_settings(settings, options: FitOptions, sky):
         return replace(settings, multiple_scattering="none", sky_elements=0)
     black = isinstance(sky, ConstantSky) and float(sky.radiance.abs().max()) == 0.0 and (
         sky.ground_radiance is None or float(sky.ground_radiance.abs().max()) == 0.0)
-    return replace(settings, multiple_scattering=options.ms_method, sky_elements=0 if black else options.sky_elements)
+    return replace(settings, multiple_scattering=options.ms_method, sky_elements=0 if black else options.sky_elements,
+                   ordinates_n=options.ordinates_n)
+
+
+def final_render_settings(settings, options: FitOptions):
+    """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full)."""
+    if options.model != "full" or options.final_ms_method == "same":
+        return settings
+    return dataclasses.replace(settings, multiple_scattering=options.final_ms_method)
 
 
 def build_model(target: Target, options: FitOptions):
@@ -344,6 +352,8 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     levels_data = build_levels(target.image, target.weight, target.cloud, options.levels, model.dtype, options.loss_mask)
     n_stages = options.levels + 1
     full_res = model.resolution
+    coarse_settings = model.settings
+    final_settings = final_render_settings(coarse_settings, options)
 
     def stage_level(s):
         return options.levels - s
@@ -429,6 +439,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
 
     try:
         for stage in range(start_stage, n_stages):
+            model.settings = final_settings if stage == n_stages - 1 else coarse_settings
             level = stage_level(stage)
             n_iters = options.iters[stage]
             resuming_here = ck is not None and stage == start_stage and ck.get("solver") is not None
@@ -533,6 +544,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         message = status.message
 
     # final evaluation at full size and full grid
+    model.settings = final_settings
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj, _, final_solver = last_objective
         final_params, u_star = final_obj.params, last_u

@@ -268,11 +268,33 @@ def load_target(path: str | Path, scene: str | Path | object | None = None, mask
         cloud, ignore = read_mask_file(mask, img.shape[:2])
         info["mask"] = dict(method=f"mask file {mask}")
     if kind == "photo":
+        check_photo_content(img, cloud, ignore, str(p), mask_given=mask is not None)
         sky = ~cloud & ~ignore
         background = sky_background(img, sky)
         info["sky_fraction"] = float(sky.mean())
     weight = (~ignore).astype(np.float64)
     return Target(img, cloud, weight, kind, str(p), cfg, alpha, background, exposure_known, None, info)
+
+
+def check_photo_content(img: np.ndarray, cloud: np.ndarray, ignore: np.ndarray, path: str, mask_given: bool,
+                        min_sky_fraction: float = 0.02) -> None:
+    """Refuse, in one line, a photo with nothing to fit: blank (all black, or every pixel the same
+    value: no cloud can be told from sky) or, with the automatic mask, no sky (the fit needs sky
+    pixels around the cloud for its background and exposure; an orange sunset sky made 99.4 % of a
+    frame 'cloud')."""
+    lum = luminance(img)
+    if float(lum.max()) <= 1e-6 or float(np.percentile(lum, 99.5) - np.percentile(lum, 0.5)) <= 1e-3 * max(float(lum.max()), 1e-12):
+        raise CloudfitInputError("the photo is blank (all pixels black or the same value): there is no cloud to fit",
+                                 file=path, expected="a photo with a cloud against sky",
+                                 got=f"luminance {float(lum.min()):.3g}-{float(lum.max()):.3g}")
+    if not mask_given:
+        sky = ~cloud & ~ignore
+        frac = float(sky.mean())
+        if frac < min_sky_fraction:
+            raise CloudfitInputError("no sky found in the photo", file=path, key="--mask",
+                                     expected=f"at least {min_sky_fraction:.0%} sky pixels",
+                                     got=f"{frac:.1%} sky, {float(cloud.mean()):.1%} cloud (automatic mask)",
+                                     fix="give --mask MASK.png (white = cloud, black = sky, grey = ignore)")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -103,11 +103,6 @@ def _pinv_psd(H: np.ndarray, rel: float = 1e-12):
     return (V * inv) @ V.T, null_weight, w
 
 
-def _var(a: np.ndarray, cov: np.ndarray, null_weight: np.ndarray, V_null=None) -> float:
-    """a^T Cov a, inf when a has weight along an unidentified direction."""
-    return float(a @ cov @ a)
-
-
 def optical_thickness_fn(objective, red: ReducedVariables):
     """v -> median optical depth along the camera rays over the pixels with alpha > 0.5."""
     def f(v):
@@ -123,10 +118,21 @@ def optical_thickness_fn(objective, red: ReducedVariables):
     return f
 
 
+def central_difference_jacobian(fn, v0: torch.Tensor, h: float = 1e-3) -> np.ndarray:
+    """(N, P) Jacobian of fn at v0 by central differences (2 P evaluations, no autograd)."""
+    cols = []
+    with torch.no_grad():
+        for i in range(v0.numel()):
+            e = torch.zeros_like(v0)
+            e[i] = h
+            cols.append(((fn(v0 + e) - fn(v0 - e)) / (2 * h)).double().numpy())
+    return np.stack(cols, 1)
+
+
 def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: int = 8) -> dict:
     """Posterior 1-sigma of the variables, derived quantities, correlations and determination
     statements at u (see the module docstring). Returns {name: {value, sigma, ...}, "_meta": {...}}."""
-    from cloudfit.fit.jax_bridge import TorchFunction
+    from cloudfit.fit.jax_bridge import BridgeAdjointError, TorchFunction
     from cloudfit.fit.losses import Objective
     from cloudfit.fit.priors import block_noise_variance, block_sums, level_block
 
@@ -149,7 +155,14 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
     v0 = red.v0()
     tf = TorchFunction(res_fn, P, N, dtype=torch.float64)
     r = tf.value(v0.numpy())
-    J = tf.jacobian(v0.numpy())
+    jacobian_method = "double-vjp JVPs (exact)"
+    try:
+        tf.check_adjoint(v0.numpy())
+        J = tf.jacobian(v0.numpy())
+    except (BridgeAdjointError, RuntimeError) as exc:  # no exact double backward: central differences
+        J = central_difference_jacobian(res_fn, v0)
+        jacobian_method = (f"central differences, h = 1e-3 (the model's double backward is not available: "
+                           f"{type(exc).__name__}: {str(exc)[:120]})")
     Ji, Jr, Jz = J[:n_img], J[n_img:n_img + n_ridge], J[n_img + n_ridge:]
     data = obj.data
     T = n_img // data.image.numel()
@@ -244,6 +257,6 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         variables=mode, noise=noise, residual_variance=s2, dof=max(n_img - P, 1),
         jtj_condition=float(eig.max() / max(eig.min(), 1e-300)) if eig.size else float("nan"),
         unidentified_directions=int((eig <= max(eig.max(), 1e-300) * 1e-12).sum()) if eig.size else 0,
-        jacobian_shape=[int(N), int(P)], bridge_stats=dict(tf.stats), correlations=corr,
+        jacobian_shape=[int(N), int(P)], jacobian_method=jacobian_method, bridge_stats=dict(tf.stats), correlations=corr,
         determination=determination, priors=[p.to_json() for p in priors])
     return out
