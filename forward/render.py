@@ -107,6 +107,10 @@ class RenderResult:
     def alpha(self) -> torch.Tensor:
         return 1.0 - self.transmittance
 
+    def numpy(self):
+        """The image as a (H, W, 3) float64 numpy array (detached, on the CPU)."""
+        return self.radiance.detach().to("cpu", torch.float64).numpy()
+
 
 def extinction_field(density: DensityGrid, medium: Medium) -> torch.Tensor:
     """Extinction coefficient (km^-1) at voxel centres: extinction_scale x density, (nx, ny, nz)."""
