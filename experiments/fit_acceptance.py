@@ -11,6 +11,10 @@ reported parameter. Fits are resumable: a finished target's row is kept in out/a
 
     python experiments/fit_acceptance.py [seed ...]       # fit (default: every target made)
     python experiments/fit_acceptance.py --table          # collect -> docs/data/fit_acceptance.csv
+    python experiments/fit_acceptance.py --do [seed ...]  # variant: discrete ordinates (n = 2) in the
+                                                          # full-size stage -> fit_do/, fit_acceptance_do.csv
+    python experiments/fit_acceptance.py --exact-model    # variant: model_error = 0 (no model-error gain)
+                                                          # -> fit_exact_model/, fit_acceptance_exact_model.csv
 
 One torch thread per process (run two processes for two cores).
 """
@@ -48,22 +52,22 @@ def rel_rmse(x, ref):
     return float(np.sqrt(np.mean((x - ref) ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-30))
 
 
-def fit_one(d: Path, options: FitOptions) -> None:
+def fit_one(d: Path, options: FitOptions, sub: str = "fit") -> None:
     target = load_target(d / "target.exr", scene=d / "scene.toml")
-    if not (d / "fit" / "report.json").is_file() or (d / "fit" / "checkpoint.pt").is_file():
-        fit(target, options, outdir=d / "fit", resume=True, progress=False)
-    row = score(d)
+    if not (d / sub / "report.json").is_file() or (d / sub / "checkpoint.pt").is_file():
+        fit(target, options, outdir=d / sub, resume=True, progress=False)
+    row = score(d, sub)
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
 
 
-def score(d: Path) -> dict:
+def score(d: Path, sub: str = "fit") -> dict:
     """The row of a fitted target, from its outputs (fit/report.json, fit/fit.exr)."""
     from cloudfit.imageio import read_exr
 
     truth = json.loads((d / "truth.json").read_text())
     target = load_target(d / "target.exr", scene=d / "scene.toml")
-    rep = json.loads((d / "fit" / "report.json").read_text())
-    fit_img = read_exr(d / "fit" / "fit.exr")["RGB"].astype(np.float64)
+    rep = json.loads((d / sub / "report.json").read_text())
+    fit_img = read_exr(d / sub / "fit.exr")["RGB"].astype(np.float64)
     halves = np.load(d / "halves.npz")
     a, b = halves["a"], halves["b"]
     img = target.image
@@ -97,18 +101,19 @@ def score(d: Path) -> dict:
     # the fit's own error with the target's noise subtracted in quadrature (blocks)
     row["model_error_4x4"] = float(np.sqrt(max(row["cloud_rel_rmse_4x4"] ** 2 - row["noise_floor_4x4"] ** 2, 0.0)))
     row["mean_bias"] = float(fit_img[cloud].mean() / img[cloud].mean() - 1.0)
-    (d / "acceptance_row.json").write_text(json.dumps(row, indent=1))
+    (d / f"acceptance_row_{sub}.json").write_text(json.dumps(row, indent=1))
     return row
 
 
-def table() -> None:
-    rows = [score(p.parent.parent) for p in sorted(SET.glob("seed*/fit/report.json"), key=lambda p: int(p.parent.parent.name[4:]))
+def table(sub: str = "fit") -> None:
+    rows = [score(p.parent.parent, sub) for p in sorted(SET.glob(f"seed*/{sub}/report.json"), key=lambda p: int(p.parent.parent.name[4:]))
             if not (p.parent / "checkpoint.pt").is_file()]
+    out = OUT if sub == "fit" else OUT.with_name(f"fit_acceptance_{sub[4:]}.csv")
     if not rows:
         print("no fitted targets")
         return
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    with open(OUT, "w", newline="") as f:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         for r in rows:
@@ -123,18 +128,21 @@ def table() -> None:
 
 
 def main() -> None:
+    variant = "--do" in sys.argv
+    sub = "fit_do" if variant else ("fit_exact_model" if "--exact-model" in sys.argv else "fit")
     if "--table" in sys.argv:
-        table()
+        table(sub)
         return
     torch.set_num_threads(1)
-    seeds = [int(a) for a in sys.argv[1:]] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
+    seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
     # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
-    opts = FitOptions(time_limit_s=1200, poor_fit_rmse=0.0)
+    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, final_ms_method="discrete_ordinates" if variant else "same",
+                      model_error=0.0 if sub == "fit_exact_model" else 0.15)
     for s in seeds:
         d = SET / f"seed{s}"
         if not (d / "truth.json").is_file():
             continue
-        fit_one(d, opts)
+        fit_one(d, opts, sub)
 
 
 if __name__ == "__main__":

@@ -168,7 +168,7 @@ def level_resolution(full_res: int, level: int) -> int:
 
 def _exposure_init(state, model, target, levels_data, free):
     """Least-squares gain of the cloud light on the cloud pixels (coarsest level), as stops."""
-    if "exposure" not in free or state.num_balls == 0:
+    if "exposure" not in free or state.num_balls == 0 or target.exposure_known:
         return state
     from dataclasses import replace
 

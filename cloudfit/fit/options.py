@@ -57,6 +57,7 @@ class FitOptions:
     priors: bool = field(default=True, metadata=_meta("physical priors on g, albedo and exposure (below) and the sun above the horizon; false = the image alone (a parameter it cannot determine is then reported as such)"))
     prior_g: list = field(default_factory=lambda: [0.85, 0.05], metadata=_meta("[mean, sigma] of the Gaussian prior on g: water-droplet clouds in visible light have a Mie mean cosine of 0.84-0.87"))
     prior_albedo: list = field(default_factory=lambda: [-3.5, 0.75], metadata=_meta("[mean, sigma] of the Gaussian prior on log10(1 - albedo): water clouds in visible light, albedo 0.99-0.99999 at 2 sigma"))
+    model_error: float = field(default=0.15, metadata=_meta("renders with priors: the forward model's relative brightness error (measured against Mitsuba: -0.4 to -29 % in the mean); a free gain with a prior of this size absorbs it instead of g and the density, and its marginalisation widens their uncertainties (0 = the model taken as exact)", min=0.0, max=1.0))
     prior_exposure_sigma: float = field(default=2.0, metadata=_meta("photos: sigma (stops) of the prior on the exposure around its initial least-squares estimate (0 = none)", min=0.0))
     sun_above_horizon: bool = field(default=True, metadata=_meta("with priors: a fitted sun stays 0.5-89.5 deg above the horizon"))
     g_init: float | None = field(default=None, metadata=_meta("initial asymmetry g (default: the prior's mean with priors, else 0.7)", min=-0.98, max=0.98))
@@ -245,7 +246,10 @@ class FitOptions:
 
     def free_groups(self, kind: str) -> tuple[str, ...]:
         if self.free == "auto":
-            return DEFAULT_FREE_PHOTO if kind == "photo" else DEFAULT_FREE_RENDER
+            if kind == "photo":
+                return DEFAULT_FREE_PHOTO
+            # a render's exposure is known; with a model error its gain is a nuisance with that prior
+            return DEFAULT_FREE_RENDER + (("exposure",) if (self.priors and self.model_error > 0) else ())
         return tuple(self.free)
 
 

@@ -21,6 +21,8 @@ g                   N(0.85, 0.05)                            Mie mean cosine of 
 log10(1 - albedo)   N(-3.5, 0.75)                            water clouds in visible light: albedo
                                                              0.99-0.99999 at 2 sigma
 exposure (photos)   N(initial estimate, 2 stops)             keeps a photo's unknown gain finite
+gain (renders)      N(0, log2(1 + model_error)) stops        the forward model's brightness error
+                                                             (absorbed here, not in g and density)
 sun elevation       0.5-89.5 deg (a bound, not a Gaussian)   the sun lights the cloud from above the
                                                              horizon
 =================== ======================================== =========================================
@@ -28,6 +30,7 @@ sun elevation       0.5-89.5 deg (a bound, not a Gaussian)   the sun lights the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +76,8 @@ def build_priors(options, free, state, kind: str) -> list[Prior]:
         out.append(Prior("log10_one_minus_albedo", float(options.prior_albedo[0]), float(options.prior_albedo[1])))
     if "exposure" in free and kind == "photo" and options.prior_exposure_sigma > 0:
         out.append(Prior("exposure_stops", float(state.exposure_stops), float(options.prior_exposure_sigma)))
+    elif "exposure" in free and kind != "photo" and options.model_error > 0:  # known exposure, model error
+        out.append(Prior("exposure_stops", 0.0, float(math.log2(1.0 + options.model_error))))
     return out
 
 
