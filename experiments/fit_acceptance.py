@@ -13,8 +13,8 @@ reported parameter. Fits are resumable: a finished target's row is kept in out/a
     python experiments/fit_acceptance.py --table          # collect -> docs/data/fit_acceptance.csv
     python experiments/fit_acceptance.py --do [seed ...]  # variant: discrete ordinates (n = 2) in the
                                                           # full-size stage -> fit_do/, fit_acceptance_do.csv
-    python experiments/fit_acceptance.py --exact-model    # variant: model_error = 0 (no model-error gain)
-                                                          # -> fit_exact_model/, fit_acceptance_exact_model.csv
+    python experiments/fit_acceptance.py --model-error    # variant: model_error = 0.15 (a free gain with that
+                                                          # prior) -> fit_model_error/, fit_acceptance_model_error.csv
 
 One torch thread per process (run two processes for two cores).
 """
@@ -119,9 +119,20 @@ def table(sub: str = "fit") -> None:
         for r in rows:
             w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
     n = len(rows)
+    print("| seed | light | sky | phase | tau true | tau fit +- sigma | g true | g fit +- sigma | g: image's information | "
+          "log10(1-a) true / fit | cloud RMSE 4x4 / noise floor | mean bias | balls (true) | time s |")
+    print("|" + "---|" * 14)
+    for r in rows:
+        print(f"| {r['seed']} | {r['geometry']} | {r['sky']} | {'HG' if r['phase'].startswith('hen') else 'CS'} | "
+              f"{r['tau_true']:.1f} | {r['tau_fit']:.1f} +- {r['tau_sigma']:.1f}{'' if r['tau_covered'] else ' (x)'} | "
+              f"{r['g_true']:.3f} | {r['g_fit']:.3f} +- {r['g_sigma']:.3f}{'' if r['g_covered'] else ' (x)'} | "
+              f"{r['g_information']:.2f} | {r['log10_1ma_true']:.2f} / {r['log10_1ma_fit']:.2f} | "
+              f"{r['cloud_rel_rmse_4x4']:.1%} / {r['noise_floor_4x4']:.1%} | {r['mean_bias']:+.1%} | {r['balls']} ({r['true_balls']}) | "
+              f"{r['time_s']:.0f} |")
     for name in ("tau", "g", "log10_1ma"):
         cov = np.mean([r[f"{name}_covered"] for r in rows])
-        print(f"{name}: 2-sigma coverage {cov:.0%} of {n}")
+        iid = np.mean([abs(r[f"{name}_fit"] - r[f"{name}_true"]) <= 2 * r[f"{name}_sigma_iid"] for r in rows])
+        print(f"{name}: 2-sigma coverage {cov:.0%} of {n} (with sigma_iid, independent residuals: {iid:.0%})")
     print(f"tau within 10 %: {sum(abs(r['tau_rel_error']) < 0.1 for r in rows)}/{n}; "
           f"cloud RMSE (4x4 blocks) within 1.5x the noise floor: {sum(r['rmse_over_floor_4x4'] <= 1.5 for r in rows)}/{n}; "
           f"|g error| < 0.03: {sum(abs(r['g_fit'] - r['g_true']) < 0.03 for r in rows)}/{n}")
@@ -129,7 +140,7 @@ def table(sub: str = "fit") -> None:
 
 def main() -> None:
     variant = "--do" in sys.argv
-    sub = "fit_do" if variant else ("fit_exact_model" if "--exact-model" in sys.argv else "fit")
+    sub = "fit_do" if variant else ("fit_model_error" if "--model-error" in sys.argv else "fit")
     if "--table" in sys.argv:
         table(sub)
         return
@@ -137,7 +148,7 @@ def main() -> None:
     seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
     # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
     opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, final_ms_method="discrete_ordinates" if variant else "same",
-                      model_error=0.0 if sub == "fit_exact_model" else 0.15)
+                      model_error=0.15 if sub == "fit_model_error" else 0.0)
     for s in seeds:
         d = SET / f"seed{s}"
         if not (d / "truth.json").is_file():

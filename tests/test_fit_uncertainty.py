@@ -79,12 +79,12 @@ def test_priors_follow_the_options():
     assert ps[2].mean == pytest.approx(1.5)
     assert build_priors(FitOptions(priors=False), ("g", "albedo"), st, "render") == []
     # a render's exposure is known: free only as the model-error gain, prior N(0, log2(1 + model_error))
-    ps = build_priors(FitOptions(), ("g", "albedo", "exposure"), st, "render")
+    ps = build_priors(FitOptions(model_error=0.15), ("g", "albedo", "exposure"), st, "render")
     assert [p.quantity for p in ps] == ["g", "log10_one_minus_albedo", "exposure_stops"]
     assert ps[2].mean == 0.0 and ps[2].sigma == pytest.approx(math.log2(1.15))
-    assert "exposure" in FitOptions().free_groups("render")
-    assert "exposure" not in FitOptions(model_error=0.0).free_groups("render")
-    assert "exposure" not in FitOptions(priors=False).free_groups("render")
+    assert "exposure" in FitOptions(model_error=0.15).free_groups("render")
+    assert "exposure" not in FitOptions().free_groups("render")  # off by default
+    assert "exposure" not in FitOptions(priors=False, model_error=0.15).free_groups("render")
     assert float(Prior("log10_one_minus_albedo", -3.0, 0.5).residual(st)) == pytest.approx((-3.0 + 3.0) / 0.5, abs=1e-4)
     with pytest.raises(Exception, match="prior_g"):
         FitOptions(prior_g=[0.85, 0.0])
