@@ -147,7 +147,7 @@ def main() -> None:
     torch.set_num_threads(1)
     seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
     # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
-    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, final_ms_method="discrete_ordinates" if variant else "same",
+    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, final_ms_method="discrete_ordinates" if variant else "same",  # the table: "same"
                       model_error=0.15 if sub == "fit_model_error" else 0.0)
     for s in seeds:
         d = SET / f"seed{s}"

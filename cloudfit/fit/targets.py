@@ -358,8 +358,8 @@ def render_scene_target(scene_dict: dict, name: str = "synthetic") -> Target:
 def builtin_target(seed: int = 3, size: int = 64) -> Target:
     """The built-in synthetic target of ``cloudfit fit`` with no TARGET: a random 7-ball cloud at
     64x64 with water-cloud optics (albedo 0.9995, g 0.85, Cornette-Shanks), rendered with the full
-    model (diffusion for orders >= 2, 6 sky elements): the model a default fit uses."""
-    sd = random_cloud_scene(seed, n_balls=7, size=size, resolution=32, multiple_scattering="diffusion")
+    model of a default fit's last stage (discrete ordinates n = 2 for orders >= 2, 6 sky elements)."""
+    sd = random_cloud_scene(seed, n_balls=7, size=size, resolution=32, multiple_scattering="discrete_ordinates")
     sd["medium"].update(albedo=0.9995, g=0.85)
-    sd["render"]["sky_elements"] = 6
+    sd["render"].update(sky_elements=6, ordinates_n=2)
     return render_scene_target(sd, name=f"builtin:seed{seed}")
