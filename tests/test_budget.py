@@ -57,8 +57,9 @@ def test_large_jpeg_is_decoded_reduced(tmp_path, monkeypatch):
     from cloudfit.fit.targets import load_target
 
     rng = np.random.default_rng(0)
-    img = np.full((2000, 3000, 3), 90, np.uint8)
-    img[500:1500, 800:2200] = 230  # a bright "cloud" on a darker sky
+    img = np.empty((2000, 3000, 3), np.uint8)
+    img[:] = (60, 90, 160)  # a blue sky (a grey frame has no sky for the mask: refused)
+    img[500:1500, 800:2200] = 230  # a bright "cloud"
     img = np.clip(img.astype(int) + rng.integers(-5, 6, img.shape), 0, 255).astype(np.uint8)
     path = tmp_path / "big.jpg"
     Image.fromarray(img).save(path, quality=90)

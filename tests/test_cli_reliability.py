@@ -152,7 +152,8 @@ def test_exr_target_without_its_scene_is_refused(tmp_path, capsys):
 
     from cloudfit.imageio import write_exr
 
-    img = np.full((16, 16, 3), 0.05, np.float32)
+    img = np.empty((16, 16, 3), np.float32)
+    img[:] = (0.02, 0.04, 0.1)  # blue sky
     img[4:12, 4:12] = 0.5
     write_exr(tmp_path / "t.exr", img)
     code, err, _ = _run(capsys, "fit", str(tmp_path / "t.exr"), "-o", str(tmp_path / "o"), "--quiet")
