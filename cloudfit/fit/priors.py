@@ -33,7 +33,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 
@@ -59,9 +58,6 @@ class Prior:
 
     def to_json(self) -> dict:
         return dict(quantity=self.quantity, mean=self.mean, sigma=self.sigma)
-
-
-PRIOR_GROUP = {"g": "g", "log10_one_minus_albedo": "albedo", "exposure_stops": "exposure"}
 
 
 def build_priors(options, free, state, kind: str) -> list[Prior]:
@@ -149,10 +145,3 @@ def stage_prior_weight(objective, u: torch.Tensor, block_px: int) -> dict:
     cloud_w = block_sums(data.cloud.to(torch.float64)[None, ..., None], b)
     est = block_noise_variance(imgs, data.weight, b, cloud_w if bool((cloud_w > 0).any()) else None)
     return est
-
-
-def standard_normal_quantile_coverage(errors: np.ndarray, sigmas: np.ndarray, k: float = 2.0) -> float:
-    """Fraction of |error| <= k sigma (coverage of k-sigma intervals)."""
-    e, s = np.asarray(errors, float), np.asarray(sigmas, float)
-    ok = np.isfinite(e) & (s >= 0)
-    return float(np.mean(np.abs(e[ok]) <= k * s[ok])) if ok.any() else float("nan")
