@@ -64,6 +64,9 @@ def cmd_render(args) -> int:
             raise CloudfitInputError("nothing to render", expected="a SCENE.toml or --preset NAME", got=None)
         for override in args.set or []:
             cfg = _apply_override(cfg, override)
+        view = getattr(args, "view", 0)
+        if cfg.num_views > 1 or view:
+            cfg = cfg.view(view)
     with _stage("build density grid and lights", timings, bar):
         st = build_scene(cfg)
         hull = st.ray_hull()
@@ -106,7 +109,11 @@ def _apply_override(cfg, text: str):
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
         parsed = value
-    data.setdefault(section, {})[key] = parsed
+    if isinstance(data.get(section), list):  # [[camera]]: the override applies to every view
+        for entry in data[section]:
+            entry[key] = parsed
+    else:
+        data.setdefault(section, {})[key] = parsed
     if section == "sun":  # the sun is given one way: the override replaces the other
         if key == "direction":
             data["sun"].pop("elevation_deg", None)
@@ -197,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", default="render.exr", help="output .exr path (default: render.exr)")
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a scene key, value in TOML syntax (repeatable), e.g. --set render.multiple_scattering='\"auto\"'")
+    r.add_argument("--view", type=int, default=0, metavar="N",
+                   help="with one [[camera]] table per view: render view N (0-based; default 0)")
     r.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; the dataset workers use 1)")
     r.set_defaults(func=cmd_render)

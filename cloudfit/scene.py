@@ -124,12 +124,30 @@ class SceneConfig:
     output: OutputSection
     base_dir: Path = Path(".")
     source: str | None = None
+    cameras: list | None = None  # every view of a [[camera]] array (``camera`` is the first); None = [camera]
+
+    def __post_init__(self):
+        if self.cameras is None:
+            self.cameras = [self.camera]
+
+    @property
+    def num_views(self) -> int:
+        return len(self.cameras)
+
+    def view(self, index: int) -> "SceneConfig":
+        """The same scene seen by camera ``index`` alone (a one-view SceneConfig)."""
+        if not 0 <= index < len(self.cameras):
+            raise CloudfitInputError("no such view", file=self.source, key="camera",
+                                     expected=f"a view index 0..{len(self.cameras) - 1}", got=index)
+        return dataclasses.replace(self, camera=self.cameras[index], cameras=[self.cameras[index]])
 
     def to_dict(self) -> dict:
         out = {}
         for name in SECTIONS:
             sec = dataclasses.asdict(getattr(self, name))
             out[name] = {k: v for k, v in sec.items() if v is not None}
+        if len(self.cameras) > 1:
+            out["camera"] = [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in self.cameras]
         return out
 
 
@@ -143,7 +161,18 @@ def parse_scene(data: dict, file: str | None = None, base_dir: Path | None = Non
     for key in REQUIRED_SECTIONS:
         if key not in data:
             raise CloudfitInputError("missing section", file=file, key=key, fix=f"add a [{key}] table")
+    cam_data = data.get("camera")
+    if isinstance(cam_data, list):  # [[camera]]: several views of one scene
+        if not cam_data:
+            raise CloudfitInputError("an empty camera array", file=file, key="camera",
+                                     expected="a [camera] table or one [[camera]] table per view", got=[])
+        cameras = [parse_section(CameraSection, c, f"camera[{i}]", file) for i, c in enumerate(cam_data)]
+        data = {**data, "camera": cam_data[0]}
+    else:
+        cameras = None
     parts = {name: parse_section(cls, data.get(name), name, file) for name, cls in SECTIONS.items()}
+    if cameras is not None:
+        parts["camera"] = cameras[0]
     d: DensitySection = parts["density"]
     given = [k for k in ("metaballs", "metaballs_file", "grid_file") if getattr(d, k) is not None]
     if len(given) != 1:
@@ -161,15 +190,16 @@ def parse_scene(data: dict, file: str | None = None, base_dir: Path | None = Non
                                  file=file, key="sun.direction", expected="one of the two", got="both")
     if s.direction is not None and math.sqrt(sum(x * x for x in s.direction)) < 1e-9:
         raise CloudfitInputError("zero vector", file=file, key="sun.direction", expected="a non-zero vector", got=s.direction)
-    c: CameraSection = parts["camera"]
-    if math.dist(c.position, c.look_at) < 1e-9:
-        raise CloudfitInputError("camera position equals look_at", file=file, key="camera.look_at",
-                                 expected="a point different from camera.position", got=c.look_at)
-    fwd = np.subtract(c.look_at, c.position)
-    if np.linalg.norm(np.cross(fwd, c.up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(c.up), 1e-30):
-        raise CloudfitInputError("camera up is parallel to the view direction", file=file, key="camera.up",
-                                 expected="a vector not parallel to look_at - position", got=c.up)
-    return SceneConfig(**parts, base_dir=base_dir or Path("."), source=file)
+    for i, c in enumerate(cameras or [parts["camera"]]):
+        where = "camera" if cameras is None else f"camera[{i}]"
+        if math.dist(c.position, c.look_at) < 1e-9:
+            raise CloudfitInputError("camera position equals look_at", file=file, key=f"{where}.look_at",
+                                     expected="a point different from camera.position", got=c.look_at)
+        fwd = np.subtract(c.look_at, c.position)
+        if np.linalg.norm(np.cross(fwd, c.up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(c.up), 1e-30):
+            raise CloudfitInputError("camera up is parallel to the view direction", file=file, key=f"{where}.up",
+                                     expected="a vector not parallel to look_at - position", got=c.up)
+    return SceneConfig(**parts, base_dir=base_dir or Path("."), source=file, cameras=cameras)
 
 
 def _check_ball(ball: Any, i: int, file: str | None) -> None:

@@ -199,15 +199,17 @@ def _exposure_init(state, model, target, levels_data, free):
 # ---------------------------------------------------------------------------------------------
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
-                    stage: int):
+                    stage: int, views: list | None = None):
     """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
     quarter of the balls per round, the least useful first, never the last ball), then grow up to
     ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
     below 0.5, or below half the target's alpha where it is known) and on the high-residual cloud
     pixels (3x3-mean |luminance error| > ``grow_residual`` x the median cloud luminance), by the same
     disc packing as the initialisation, at the median depth of the existing balls; a grown ball
-    must then earn its place at the next prune test."""
-    from cloudfit.fit.init import balls_from_discs, pack_discs
+    must then earn its place at the next prune test. Several views (``views``: [(model, data,
+    target)], view 0 first): the prune test uses every view's loss (``objective_factory``), and
+    balls grow on the worst-fitted view's pixels first (largest loss), then on the next
+    view's, until ``grow_max``."""
 
     def loss_of(s):
         obj = objective_factory(s)
@@ -230,46 +232,73 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
             state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
             log.append(dict(stage=stage, action="prune", balls=sorted(drop), loss_increase=[float(incs[b]) for b in sorted(drop)],
                             criterion=f"relative loss increase < {options.prune_tol}", now=state.num_balls))
-    if options.grow and options.grow_max > 0 and state.num_balls < options.max_balls:
-        with torch.no_grad():
-            img, alpha, _ = model.render(state, data.width, data.height, data.level,
-                                         level_resolution(model.resolution, data.level))
-        a = alpha.double().numpy()
-        cloud = data.cloud.numpy()
-        if target.alpha is not None and data.level == 0:
-            under = cloud & (a < 0.5 * target.alpha)
-        else:
-            under = cloud & (a < 0.5)
-        if options.grow_residual > 0:
-            from scipy import ndimage
+    budget = options.grow_max
+    views = views or [(model, data, target)]
+    order = list(range(len(views)))
+    if len(views) > 1 and options.grow:  # the worst-fitted view grows first
+        from cloudfit.fit.views import objective_views
 
-            from cloudfit.fit.targets import luminance
-
-            lt = luminance(data.image.double().numpy())
-            lf = luminance(img.double().numpy())
-            err = ndimage.uniform_filter(np.abs(lf - lt), 3)
-            ref = max(float(np.median(lt[cloud])) if cloud.any() else float(lt.mean()), 1e-12)
-            under = under | (cloud & (err > options.grow_residual * ref))
-        n_new = min(options.grow_max, options.max_balls - state.num_balls)
-        discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
+        obj = objective_factory(state)
+        u0 = obj.params.pack(state)
+        view_loss = [v.image_only_loss(u0) for v in objective_views(obj)]
+        order = sorted(order, key=lambda i: -view_loss[i])
+    for vi in order:
+        v_model, v_data, v_target = views[vi]
+        if not (options.grow and budget > 0 and state.num_balls < options.max_balls):
+            break
+        n_new = min(budget, options.max_balls - state.num_balls)
+        state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options)
+        budget -= len(discs)
         if discs:
-            cam = model.camera_for(data.width, data.height)
-            cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
-            fwd = cam.basis()[2]
-            depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
-            depth = float(depths.median())
-            talpha = None
-            if target.alpha is not None:
-                f = target.width // data.width
-                talpha = target.alpha[::f, ::f][: data.height, : data.width]
-            c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
-            state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
-                                     torch.cat([state.densities, d]))
-            log.append(dict(stage=stage, action="grow", added=len(discs), discs_px=[[round(v, 2) for v in x] for x in discs],
+            log.append(dict(stage=stage, action="grow", added=len(discs), view=vi,
+                            discs_px=[[round(v, 2) for v in x] for x in discs],
                             criterion=f"disc radius >= {options.grow_min_px} px in the under-covered or "
                                       f"high-residual (> {options.grow_residual:g} x median cloud luminance) pixels",
                             now=state.num_balls))
     return state
+
+
+def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions):
+    """Up to ``n_new`` balls on one view's under-covered or high-residual cloud pixels (see
+    ``structure_round``), at the median depth of the existing balls along that view. Returns
+    (state, discs)."""
+    from cloudfit.fit.init import balls_from_discs, pack_discs
+
+    with torch.no_grad():
+        img, alpha, _ = model.render(state, data.width, data.height, data.level,
+                                     level_resolution(model.resolution, data.level))
+    a = alpha.double().numpy()
+    cloud = data.cloud.numpy()
+    if target.alpha is not None and data.level == 0:
+        under = cloud & (a < 0.5 * target.alpha)
+    else:
+        under = cloud & (a < 0.5)
+    if options.grow_residual > 0:
+        from scipy import ndimage
+
+        from cloudfit.fit.targets import luminance
+
+        lt = luminance(data.image.double().numpy())
+        lf = luminance(img.double().numpy())
+        err = ndimage.uniform_filter(np.abs(lf - lt), 3)
+        ref = max(float(np.median(lt[cloud])) if cloud.any() else float(lt.mean()), 1e-12)
+        under = under | (cloud & (err > options.grow_residual * ref))
+    discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
+    if not discs:
+        return state, discs
+    cam = model.camera_for(data.width, data.height)
+    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    fwd = cam.basis()[2]
+    depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
+    depth = float(depths.median())
+    talpha = None
+    if target.alpha is not None:
+        f = target.width // data.width
+        talpha = target.alpha[::f, ::f][: data.height, : data.width]
+    c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
+    state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
+                             torch.cat([state.densities, d]))
+    return state, discs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -321,22 +350,32 @@ class _Progress:
             self.bar.close()
 
 
-def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | None = None, resume: bool = False,
+def fit(target: Target | list, options: FitOptions | None = None, outdir: str | Path | None = None, resume: bool = False,
         progress: bool = True, stop_after: int | None = None, write_outputs: bool = True) -> FitResult:
-    """Fit the target; see the module docstring. ``stop_after`` (tests) simulates a kill after that
-    many iterations (after the checkpoint is written). With ``outdir``, checkpoints go there and,
-    with ``write_outputs``, the report files at the end."""
+    """Fit the target (or a list of targets: several views of one cloud, ``cloudfit.fit.views``);
+    see the module docstring. ``stop_after`` (tests) simulates a kill after that many iterations
+    (after the checkpoint is written). With ``outdir``, checkpoints go there and, with
+    ``write_outputs``, the report files at the end. Balls start from view 0's cloud mask; grow and
+    prune look at view 0 and test removals on every view's loss."""
     from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
     from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
     from cloudfit.fit.params import CloudState, FitParameters
     from cloudfit.fit.priors import Prior, build_priors, stage_prior_weight
+    from cloudfit.fit.views import MultiViewObjective
 
+    targets = list(target) if isinstance(target, (list, tuple)) else [target]
+    if not targets:
+        raise ValueError("fit needs a target")
+    target = targets[0]
     options = options or FitOptions()
     torch.manual_seed(options.seed)
     t0 = time.perf_counter()
     outdir = Path(outdir) if outdir is not None else None
     ckpt_path = outdir / CHECKPOINT_NAME if outdir is not None else None
     fp = fingerprint(target.image, options.to_dict(), dict(kind=target.kind, path=str(target.path)))
+    if len(targets) > 1:
+        fp = fingerprint(np.concatenate([t.image.reshape(-1) for t in targets]), options.to_dict(),
+                         dict(kind=target.kind, paths=[str(t.path) for t in targets]))
 
     if not target.has_cloud:
         res = FitResult(FitStatus.no_cloud, f"{FitStatus.no_cloud.message} ({int(target.cloud.sum())} cloud pixels "
@@ -349,7 +388,10 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         return res
 
     model, base, free = build_model(target, options)
-    levels_data = build_levels(target.image, target.weight, target.cloud, options.levels, model.dtype, options.loss_mask)
+    models = [model] + [build_model(t, options)[0] for t in targets[1:]]
+    levels_views = [build_levels(t.image, t.weight, t.cloud, options.levels, model.dtype, options.loss_mask)
+                    for t in targets]
+    levels_data = levels_views[0]
     n_stages = options.levels + 1
     full_res = model.resolution
     coarse_settings = model.settings
@@ -362,8 +404,15 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         return level_resolution(full_res, stage_level(s))
 
     def objective_for(state, params, stage, u_prior=None, prior_weight=0.0):
-        return Objective(model, params, state, levels_data[stage_level(stage)], options.loss, stage_resolution(stage),
-                         options.reg_weight, u_prior, options.log_eps, priors=priors, prior_weight=prior_weight)
+        views = [Objective(m, params, state, lv[stage_level(stage)], options.loss, stage_resolution(stage),
+                           options.reg_weight if i == 0 else 0.0, u_prior if i == 0 else None, options.log_eps,
+                           priors=priors if i == 0 else None, prior_weight=prior_weight if i == 0 else 0.0)
+                 for i, (m, lv) in enumerate(zip(models, levels_views))]
+        return views[0] if len(views) == 1 else MultiViewObjective(views)
+
+    def set_settings(settings):
+        for m in models:
+            m.settings = settings
 
     def stage_free(stage):
         """The free groups of a stage: g and albedo only at full size unless optics_in_coarse_stages."""
@@ -439,7 +488,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
 
     try:
         for stage in range(start_stage, n_stages):
-            model.settings = final_settings if stage == n_stages - 1 else coarse_settings
+            set_settings(final_settings if stage == n_stages - 1 else coarse_settings)
             level = stage_level(stage)
             n_iters = options.iters[stage]
             resuming_here = ck is not None and stage == start_stage and ck.get("solver") is not None
@@ -529,7 +578,8 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
                 if options.prune or options.grow:
                     state = structure_round(state, model, levels_data[level],
                                             lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, **param_kw), st),
-                                            options, target, structure, stage)
+                                            options, target, structure, stage,
+                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets)])
                 checkpoint(stage + 1, 0, state, None, None, None, None)
                 if stop_after is not None and global_it >= stop_after:
                     bar.close()
@@ -544,7 +594,7 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         message = status.message
 
     # final evaluation at full size and full grid
-    model.settings = final_settings
+    set_settings(final_settings)
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj, _, final_solver = last_objective
         final_params, u_star = final_obj.params, last_u
@@ -553,21 +603,32 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
         final_obj = objective_for(state, final_params, n_stages - 1, None,
                                   float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
         u_star, final_solver = final_params.pack(state), None
+    from cloudfit.fit.views import objective_views
+
+    view_images, view_metrics, final_loss = [], [], 0.0
     with torch.no_grad():
-        img, alpha = final_obj.image(u_star)
-        final_loss = float(final_obj.loss_fn.total(img))
-    fit_img = img.double().numpy()
-    fit_alpha = alpha.double().numpy()
+        for vt, vobj in zip(targets, objective_views(final_obj)):
+            img, alpha = vobj.image(u_star)
+            final_loss += float(vobj.loss_fn.total(img))
+            vi, va = img.double().numpy(), alpha.double().numpy()
+            valid = vt.weight > 0
+            view_images.append((vi, va))
+            view_metrics.append(dict(
+                image_rel_rmse=relative_rmse(vi, vt.image, valid),
+                cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
+                ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
+    fit_img, fit_alpha = view_images[0]
     valid = target.weight > 0
-    metrics = dict(
-        image_rel_rmse=relative_rmse(fit_img, target.image, valid),
-        cloud_rel_rmse=relative_rmse(fit_img, target.image, target.cloud & valid),
-        ssim=ssim_value(fit_img, target.image),
-        cloud_ssim=ssim_value(fit_img, target.image, target.cloud),
-    )
+    metrics = dict(view_metrics[0])
+    if len(targets) > 1:  # over all views: the worst view's errors, and every view's
+        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
+                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
+                       ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics)]
     if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
             and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
-        message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%} > "
+        message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"
+                   f"{' (worst view)' if len(targets) > 1 else ''} > "
                    f"poor_fit_rmse {options.poor_fit_rmse:.0%} on {int((target.cloud & valid).sum())} cloud pixels; "
                    f"the fit itself ended as: {message})")
         status = FitStatus.poor_fit
@@ -587,12 +648,12 @@ def fit(target: Target, options: FitOptions | None = None, outdir: str | Path | 
     res = FitResult(status, message, solver_names, loss=final_loss, time_s=elapsed(), iterations=len(history),
                     evaluations=total_evals, state=state, params=final_params, history=history,
                     structure=structure, uncertainty=unc, metrics=metrics, solver_message=solver_message,
-                    fit_image=fit_img, fit_alpha=fit_alpha, info=info)
+                    fit_image=fit_img, fit_alpha=fit_alpha, info=info, view_images=view_images)
     if outdir is not None and write_outputs:
         from cloudfit.fit.report import write_report
 
         res.info["outputs"] = str(outdir)
-        write_report(res, target, options, outdir, model)
+        write_report(res, target, options, outdir, model, views=list(zip(targets, models)))
     if ckpt_path is not None:
         from cloudfit.fit.checkpoint import remove_checkpoint
 

@@ -17,8 +17,9 @@ from cloudfit.errors import CloudfitInputError
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     from cloudfit.fit.options import SOLVERS
 
-    p.add_argument("target", nargs="?", help="target image: .exr / .png render (with --scene) or a .jpg/.png photo; "
-                                             "omitted: fit the built-in synthetic target")
+    p.add_argument("target", nargs="*", help="target image: .exr / .png render (with --scene) or a .jpg/.png photo; "
+                                             "several: views of one cloud, the i-th seen by the scene's i-th "
+                                             "[[camera]]; omitted: fit the built-in synthetic target")
     p.add_argument("-o", "--output", default="fit_out", help="output directory (default: fit_out)")
     p.add_argument("--scene", help="scene TOML with the target's camera, sun, sky and render settings (its balls are ignored)")
     p.add_argument("--mask", help="mask image overriding the automatic one: white = cloud, black = sky, grey = ignore")
@@ -76,7 +77,7 @@ def _options_from_args(args):
 
 
 def fit_command(args) -> int:
-    from cloudfit.fit import builtin_target, fit, load_target
+    from cloudfit.fit import builtin_target, fit
     from cloudfit.imageio import check_writable
 
     t0 = time.perf_counter()
@@ -97,7 +98,7 @@ def fit_command(args) -> int:
         ok = sum(r["exit_code"] == 0 for r in rows)
         print(f"batch: {ok}/{len(rows)} fits succeeded; summary in {out}/summary.csv; total {time.perf_counter() - t0:.1f} s")
         return 0 if ok == len(rows) else 3
-    if args.target is None:
+    if not args.target:
         if args.scene or args.mask:
             raise CloudfitInputError("--scene/--mask need a TARGET", key="TARGET", expected="a target image", got=None)
         seed = 3 if args.seed is None else args.seed
@@ -105,11 +106,16 @@ def fit_command(args) -> int:
               f"64x64, water-cloud optics, full model, known camera and sun)", file=sys.stderr)
         target = builtin_target(seed)
     else:
-        target = load_target(args.target, scene=args.scene, mask=args.mask, max_size=opts.max_size, kind=args.kind)
-    print(f"[cloudfit] target {target.path}: {target.kind}, {target.width}x{target.height}, "
-          f"cloud {target.cloud_fraction:.1%} of the pixels ({target.info.get('mask', {}).get('method', '')})",
-          file=sys.stderr)
+        from cloudfit.fit.views import load_views
+
+        views = load_views(args.target, scene=args.scene, mask=args.mask, max_size=opts.max_size, kind=args.kind)
+        target = views[0] if len(views) == 1 else views
+    for t in (target if isinstance(target, list) else [target]):
+        print(f"[cloudfit] target {t.path}: {t.kind}, {t.width}x{t.height}, "
+              f"cloud {t.cloud_fraction:.1%} of the pixels ({t.info.get('mask', {}).get('method', '')})",
+              file=sys.stderr)
     res = fit(target, opts, outdir=out, resume=args.resume, progress=not args.quiet)
+    target = target[0] if isinstance(target, list) else target
     print(res.summary())
     if target.truth is not None and res.state is not None:
         t = target.truth

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -137,11 +138,21 @@ def level_block(block_px: int, level: int) -> int:
 
 def stage_prior_weight(objective, u: torch.Tensor, block_px: int) -> dict:
     """The prior weight of a stage: the block noise variance of the image residuals at u (at the
-    stage's start), blocks weighted by their cloud pixels."""
-    with torch.no_grad():
-        imgs = objective.residual_images(u)
-    data = objective.data
-    b = level_block(block_px, data.level)
-    cloud_w = block_sums(data.cloud.to(torch.float64)[None, ..., None], b)
-    est = block_noise_variance(imgs, data.weight, b, cloud_w if bool((cloud_w > 0).any()) else None)
-    return est
+    stage's start), blocks weighted by their cloud pixels. Several views (``views``): the mean of
+    the views' variances (each view's residuals are normalised by its own target)."""
+    from cloudfit.fit.views import objective_views
+
+    ests = []
+    for view in objective_views(objective):
+        with torch.no_grad():
+            imgs = view.residual_images(u)
+        data = view.data
+        b = level_block(block_px, data.level)
+        cloud_w = block_sums(data.cloud.to(torch.float64)[None, ..., None], b)
+        ests.append(block_noise_variance(imgs, data.weight, b, cloud_w if bool((cloud_w > 0).any()) else None))
+    if len(ests) == 1:
+        return ests[0]
+    var = float(np.mean([e["variance"] for e in ests]))
+    iid = float(np.mean([e["iid_variance"] for e in ests]))
+    return dict(variance=var, iid_variance=iid, inflation=var / iid if iid > 0 else 1.0,
+                blocks=int(sum(e["blocks"] for e in ests)), views=len(ests))

@@ -27,7 +27,13 @@ def _f(x) -> float:
     return float(x.detach().double()) if isinstance(x, torch.Tensor) else float(x)
 
 
-def fitted_scene_dict(result, target, model) -> dict:
+def _camera_dict(cam) -> dict:
+    return {"position": cam.position.double().tolist(), "look_at": cam.look_at.double().tolist(),
+            "up": cam.up.double().tolist(), "fov_deg": float(cam.fov_y_deg), "width": int(cam.width),
+            "height": int(cam.height)}
+
+
+def fitted_scene_dict(result, target, model, views=None) -> dict:
     """Scene dictionary (validated by cloudfit.scene.parse_scene) of the fitted cloud."""
     from forward.lights import ConstantSky
 
@@ -44,10 +50,10 @@ def fitted_scene_dict(result, target, model) -> dict:
         "medium": {"extinction_scale": _f(s.extinction_scale), "albedo": min(_f(s.albedo), 1.0), "phase": model.phase_model,
                    "g": _f(s.g), "rayleigh_fraction": float(model.rayleigh_fraction)},
         "sun": {"direction": [float(v) for v in sun_dir], "irradiance": [max(float(v), 0.0) for v in irr]},
-        "camera": {"position": cam.position.double().tolist(), "look_at": cam.look_at.double().tolist(),
-                   "up": cam.up.double().tolist(), "fov_deg": float(cam.fov_y_deg), "width": int(cam.width),
-                   "height": int(cam.height)},
+        "camera": _camera_dict(cam),
     }
+    if views and len(views) > 1:  # one [[camera]] per view
+        out["camera"] = [_camera_dict(m.camera) for _, m in views]
     if isinstance(model.sky, ConstantSky):
         sky_gain = _f(s.sky_scale) * (gain if model.background == "scene" else np.ones(3))
         rad = (model.sky.radiance.double().numpy() * sky_gain).tolist()
@@ -169,8 +175,9 @@ def report_dict(result, target, options) -> dict:
     return _jsonable(d)
 
 
-def write_report(result, target, options, outdir, model) -> dict:
-    """Write every output file; returns {name: path}."""
+def write_report(result, target, options, outdir, model, views=None) -> dict:
+    """Write every output file; returns {name: path}. ``views``: [(target, model)] of a multi-view
+    fit (view 0 first): views 1.. get ``fit_view{i}.exr`` and ``side_by_side_view{i}.png``."""
     import tomli_w
 
     out = Path(outdir)
@@ -179,7 +186,7 @@ def write_report(result, target, options, outdir, model) -> dict:
     if result.state is not None and model is not None and result.fit_image is not None:
         from cloudfit.scene import parse_scene
 
-        scene = fitted_scene_dict(result, target, model)
+        scene = fitted_scene_dict(result, target, model, views)
         parse_scene(scene, file="fitted_scene.toml")  # validate before writing
         with atomic_path(out / "fitted_scene.toml") as tmp:
             Path(tmp).write_text("# written by cloudfit fit: the fitted cloud (render it with `cloudfit render`)\n"
@@ -191,6 +198,10 @@ def write_report(result, target, options, outdir, model) -> dict:
         write_png_preview(out / "target.png", target.image, exp)
         side_by_side(out / "side_by_side.png", target.image, result.fit_image, target.weight)
         paths.update(exr=out / "fit.exr", png=out / "fit.png", side_by_side=out / "side_by_side.png")
+        for i, ((vt, _), (vi, va)) in enumerate(zip((views or [])[1:], result.view_images[1:]), start=1):
+            write_exr(out / f"fit_view{i}.exr", vi, va)
+            side_by_side(out / f"side_by_side_view{i}.png", vt.image, vi, vt.weight)
+            paths[f"exr_view{i}"] = out / f"fit_view{i}.exr"
     convergence_plot(out / "convergence.png", result.history,
                      f"{result.solver}: {result.status.name}, final loss {result.loss:.3g}")
     paths["convergence"] = out / "convergence.png"

@@ -60,6 +60,7 @@ class FitResult:
     fit_image: np.ndarray | None = None
     fit_alpha: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    view_images: list = field(default_factory=list)  # [(image (H, W, 3), alpha (H, W))] per view (view 0 = fit_image)
 
     @property
     def success(self) -> bool:

@@ -135,20 +135,23 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
     from cloudfit.fit.jax_bridge import BridgeAdjointError, TorchFunction
     from cloudfit.fit.losses import Objective
     from cloudfit.fit.priors import block_noise_variance, block_sums, level_block
+    from cloudfit.fit.views import MultiViewObjective, objective_views
 
     obj = objective
     if not obj.least_squares:
-        obj = Objective(objective.model, objective.params, objective.base, objective.data, {"l2": 1.0},
-                        objective.resolution, 0.0, None, priors=objective.priors, prior_weight=objective.prior_weight)
+        views = [Objective(o.model, o.params, o.base, o.data, {"l2": 1.0}, o.resolution, 0.0, None,
+                           priors=o.priors, prior_weight=o.prior_weight) for o in objective_views(objective)]
+        obj = views[0] if len(views) == 1 else MultiViewObjective(views)
+    views = objective_views(obj)
     red = ReducedVariables(obj.params, obj.base, u, mode)
     n_img, n_ridge = obj.num_image_residuals(), obj.num_ridge_residuals()
     priors = obj.priors
     n_pr = len(priors)
 
-    def res_fn(v):  # image residuals, ridge, unweighted prior z
+    def res_fn(v):  # image residuals (view by view), ridge, unweighted prior z
         uu = red.u_of_v(v)
-        img, _ = obj.image(uu)
-        return torch.cat([obj.loss_fn.residuals(img).to(v.dtype), obj._reg(uu), obj.prior_z(uu)])
+        parts = [o.loss_fn.residuals(o.image(uu)[0]).to(v.dtype) for o in views]
+        return torch.cat(parts + [obj._reg(uu), obj.prior_z(uu)])
 
     P = red.size
     N = n_img + n_ridge + n_pr
@@ -163,24 +166,38 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         J = central_difference_jacobian(res_fn, v0)
         jacobian_method = (f"central differences, h = 1e-3 (the model's double backward is not available: "
                            f"{type(exc).__name__}: {str(exc)[:120]})")
-    Ji, Jr, Jz = J[:n_img], J[n_img:n_img + n_ridge], J[n_img + n_ridge:]
-    data = obj.data
-    T = n_img // data.image.numel()
-    H_, W_, C_ = data.image.shape
-    r_img = torch.as_tensor(r[:n_img]).reshape(T, H_, W_, C_)
-    # leverage of every pixel: sum over the columns of J_ip^2 / |J_p|^2
-    col = np.maximum((Ji ** 2).sum(0), 1e-300)
-    lev = torch.as_tensor(((Ji ** 2) / col).sum(1)).reshape(T, H_, W_, C_)
-    b = level_block(block_px, data.level)
-    lev_b = block_sums(lev, b)
-    noise = block_noise_variance(r_img, data.weight, b, lev_b if bool((lev_b > 0).any()) else None)
-    s2 = max(noise["variance"], 1e-300)
-    s2_iid = max(noise["iid_variance"], 1e-300)
-    H_data = Ji.T @ Ji + Jr.T @ Jr
+    Ji_all, Jr, Jz = J[:n_img], J[n_img:n_img + n_ridge], J[n_img + n_ridge:]
+    H_data, H_iid = np.zeros((P, P)), np.zeros((P, P))
+    noises, row = [], 0
+    for vi, o in enumerate(views):  # each view's residuals with their own block noise
+        data = o.data
+        n_v = o.num_image_residuals()
+        Ji = Ji_all[row:row + n_v]
+        T = n_v // data.image.numel()
+        H_, W_, C_ = data.image.shape
+        r_img = torch.as_tensor(r[row:row + n_v]).reshape(T, H_, W_, C_)
+        row += n_v
+        # leverage of every pixel: sum over the columns of J_ip^2 / |J_p|^2
+        col = np.maximum((Ji ** 2).sum(0), 1e-300)
+        lev = torch.as_tensor(((Ji ** 2) / col).sum(1)).reshape(T, H_, W_, C_)
+        b = level_block(block_px, data.level)
+        lev_b = block_sums(lev, b)
+        noise = block_noise_variance(r_img, data.weight, b, lev_b if bool((lev_b > 0).any()) else None)
+        s2 = max(noise["variance"], 1e-300)
+        s2_iid = max(noise["iid_variance"], 1e-300)
+        H_data += Ji.T @ Ji / s2
+        H_iid += Ji.T @ Ji / s2_iid
+        if vi == 0:
+            H_data += Jr.T @ Jr / s2
+            H_iid += Jr.T @ Jr / s2_iid
+            s2_0 = s2
+        noises.append(noise)
+    noise = noises[0] if len(noises) == 1 else dict(views=noises)
+    s2 = s2_0
     H_prior = Jz.T @ Jz if n_pr else np.zeros((P, P))
-    cov_v, null_w, eig = _pinv_psd(H_data / s2 + H_prior)
-    cov_d, null_d, _ = _pinv_psd(H_data / s2)
-    cov_iid, _, _ = _pinv_psd(H_data / s2_iid + H_prior)
+    cov_v, null_w, eig = _pinv_psd(H_data + H_prior)
+    cov_d, null_d, _ = _pinv_psd(H_data)
+    cov_iid, _, _ = _pinv_psd(H_iid + H_prior)
 
     vt = v0.clone()
     D = torch.autograd.functional.jacobian(red.physical, vt).numpy()
@@ -253,7 +270,8 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
                                   "not determined by the image (sigma > 0.1; a prior is needed: priors = true)")
     out["_meta"] = dict(
         method="Laplace posterior: Cov = (J^T J / s^2 + J_z^T J_z)^+ with s^2 the block noise variance of the residuals "
-               f"({b} px blocks, weighted by the Jacobian's weight) and J_z the priors'; variables: {mode}",
+               f"({b} px blocks, weighted by the Jacobian's weight; one s^2 per view) and J_z the priors'; "
+               f"variables: {mode}; views: {len(views)}" + ("; optical_thickness along view 0" if len(views) > 1 else ""),
         variables=mode, noise=noise, residual_variance=s2, dof=max(n_img - P, 1),
         jtj_condition=float(eig.max() / max(eig.min(), 1e-300)) if eig.size else float("nan"),
         unidentified_directions=int((eig <= max(eig.max(), 1e-300) * 1e-12).sum()) if eig.size else 0,

@@ -1,0 +1,193 @@
+"""Several views of one cloud: how well does the fit recover the 3-D extinction field from 1, 2, 3,
+5 and 9 views of targets rendered by Mitsuba 3 volpath (not by the fit's model)?
+
+Per cloud (seed), in out/tomography/seed<k>/:
+    view<i>.exr   Mitsuba volpath, mean of two independent halves (halves<i>.npz); alpha =
+                  1 - exp(-tau) of the true density along the camera rays (the cloud mask only)
+    scene.toml    the scene with its nine [[camera]] tables and the true metaballs
+    truth.json    optics, optical thickness along view 0, spp, Mitsuba time
+    fit<n>/       the fit of the first n views (report.json, fitted_scene.toml, ...)
+
+Clouds: ``random_cloud_scene`` (5-20 balls), optical thickness along view 0 (median over alpha > 0.5)
+set to ``TAU`` (default 15: the issue asks for clouds of optical thickness <= 30; AT3D reports < 20 %
+error below a maximum optical depth of 17), Henyey-Greenstein g 0.85, albedo 0.999, sun 40 deg high
+at azimuth 300 deg, dim constant sky. Views: nine cameras 6 km from the cloud on a ring at 40 deg
+spacing, alternately 1.2 km and 3.5 km high (looking slightly up and down); subsets 1: [0], 2: [0, 4],
+3: [0, 3, 6], 5: [0, 2, 4, 6, 8], 9: all.
+
+The fit: the default options (full model, priors on, g and albedo free) but ``iters`` and image size
+from the command line. Metric: ``cloudfit.fit.views.density_volume_error``: relative RMSE and bias
+of extinction x density on one 64^3 grid around both clouds (voxels where either is non-zero).
+
+    python experiments/fit_tomography.py render [seeds] [size] [spp_per_half]
+    python experiments/fit_tomography.py fit [seeds] [views] [iters]     # e.g. fit 0 1,3,5 60,80,30
+    python experiments/fit_tomography.py table                          # -> docs/data/fit_tomography.csv
+
+One torch thread and one Dr.Jit thread per process.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cloudfit.fit.targets import random_cloud_scene  # noqa: E402
+from cloudfit.fit.views import orbit_cameras  # noqa: E402
+
+OUT = ROOT / "out" / "tomography"
+SUBSETS = {1: [0], 2: [0, 4], 3: [0, 3, 6], 5: [0, 2, 4, 6, 8], 9: list(range(9))}
+TAU = 15.0
+
+
+def cameras(size: int) -> list:
+    cams = orbit_cameras(9, span_deg=320.0, size=size, start_deg=-90.0 + 160.0)
+    for i, c in enumerate(cams):
+        c["position"][2] = 1.2 if i % 2 == 0 else 3.5
+    return cams
+
+
+def view_tau(sd: dict, view: int = 0) -> tuple[np.ndarray, float]:
+    from cloudfit.scene import build_scene, parse_scene
+    from forward.render import RenderSettings, render
+
+    st = build_scene(parse_scene(sd).view(view), dtype=torch.float64)
+    with torch.no_grad():
+        res = render(st.density, st.medium, st.sun, st.sky, st.camera, RenderSettings(first_order="midpoint"),
+                     st.ray_hull())
+    tau = -np.log(np.clip(res.transmittance.double().numpy(), 1e-300, 1.0))
+    sel = tau > np.log(2.0)
+    return tau, float(np.median(tau[sel])) if sel.any() else 0.0
+
+
+def scene_for(seed: int, size: int) -> dict:
+    sd = random_cloud_scene(seed, size=size, resolution=40)
+    sd["camera"] = cameras(size)
+    sd["medium"].update(g=0.85, albedo=0.999, phase="henyey_greenstein", rayleigh_fraction=0.0)
+    sd["sun"].update(elevation_deg=40.0, azimuth_deg=300.0)
+    _, tau0 = view_tau(sd)
+    sd["medium"]["extinction_scale"] = float(sd["medium"]["extinction_scale"] * TAU / tau0)
+    return sd
+
+
+def render_cloud(seed: int, size: int, spp: int) -> Path:
+    import tomli_w
+
+    from cloudfit.imageio import write_exr
+    from cloudfit.mitsuba_export import mitsuba_module, render_mitsuba
+    from cloudfit.scene import build_scene, parse_scene
+
+    d = OUT / f"seed{seed}"
+    d.mkdir(parents=True, exist_ok=True)
+    sd = scene_for(seed, size)
+    if not (d / "scene.toml").is_file():
+        (d / "scene.toml").write_text(tomli_w.dumps(sd), encoding="utf-8")
+    cfg = parse_scene(sd)
+    seconds = 0.0
+    for v in range(cfg.num_views):
+        if (d / f"view{v}.exr").is_file():
+            continue
+        st = build_scene(cfg.view(v))
+        t0 = time.perf_counter()
+        halves = [render_mitsuba(st.density, st.medium, st.sun, st.sky, st.camera, spp=spp,
+                                 seed=90_000 + 100 * seed + 2 * v + k) for k in range(2)]
+        seconds += time.perf_counter() - t0
+        tau, _ = view_tau(sd, v)
+        np.savez(d / f"halves{v}.npz", a=halves[0], b=halves[1])
+        write_exr(d / f"view{v}.exr", 0.5 * (halves[0] + halves[1]), 1.0 - np.exp(-tau))
+        print(f"seed{seed} view{v}: {time.perf_counter() - t0:.0f} s", flush=True)
+    if not (d / "truth.json").is_file():
+        _, tau_med = view_tau(sd)
+        truth = dict(seed=seed, g=sd["medium"]["g"], albedo=sd["medium"]["albedo"], phase=sd["medium"]["phase"],
+                     optical_thickness_view0=tau_med, extinction_scale=sd["medium"]["extinction_scale"],
+                     n_balls=len(sd["density"]["metaballs"]), spp=2 * spp, size=size,
+                     mitsuba_variant=mitsuba_module().variant(), mitsuba_seconds=seconds)
+        (d / "truth.json").write_text(json.dumps(truth, indent=1), encoding="utf-8")
+    return d
+
+
+def fit_cloud(seed: int, n_views: int, iters: list) -> dict:
+    from cloudfit.fit import FitOptions, fit
+    from cloudfit.fit.views import density_volume_error, load_views
+    from cloudfit.scene import load_scene
+
+    d = OUT / f"seed{seed}"
+    cfg = load_scene(d / "scene.toml")
+    idx = SUBSETS[n_views]
+    import dataclasses
+
+    sub = dataclasses.replace(cfg, camera=cfg.cameras[idx[0]], cameras=[cfg.cameras[i] for i in idx])
+    views = load_views([d / f"view{i}.exr" for i in idx], scene=sub)
+    opts = FitOptions(iters=list(iters), levels=len(iters) - 1, time_limit_s=0)
+    out = d / f"fit{n_views}"
+    t0 = time.perf_counter()
+    res = fit(views if len(views) > 1 else views[0], opts, outdir=out, resume=True, progress=False)
+    seconds = time.perf_counter() - t0
+    truth = json.loads((d / "truth.json").read_text())
+    balls = cfg.density.metaballs
+    true = ([b["centre"] for b in balls], [b["radius"] for b in balls], [b["density"] for b in balls])
+    s = res.state
+    err = density_volume_error((s.centres, s.radii, s.densities), true, float(s.extinction_scale),
+                               truth["extinction_scale"])
+    unc = res.uncertainty
+    row = dict(seed=seed, views=n_views, status=res.status.name, balls=res.num_balls, true_balls=truth["n_balls"],
+               density_rel_rmse=err["rel_rmse"], density_bias=err["bias"],
+               tau_view0=unc.get("optical_thickness", {}).get("value", float("nan")),
+               tau_view0_sigma=unc.get("optical_thickness", {}).get("sigma", float("nan")),
+               true_tau_view0=truth["optical_thickness_view0"], g=float(s.g),
+               g_sigma=unc.get("g", {}).get("sigma", float("nan")), true_g=truth["g"],
+               worst_view_cloud_rel_rmse=res.metrics["cloud_rel_rmse"], fit_s=seconds)
+    (out / "tomography.json").write_text(json.dumps(row, indent=1), encoding="utf-8")
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def table() -> None:
+    rows = [json.loads(p.read_text()) for p in sorted(OUT.glob("seed*/fit*/tomography.json"))]
+    rows.sort(key=lambda r: (r["seed"], r["views"]))
+    path = ROOT / "docs" / "data" / "fit_tomography.csv"
+    if rows:
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    for r in rows:
+        print(f"seed {r['seed']} views {r['views']}: density rel RMSE {r['density_rel_rmse']:.1%}, bias "
+              f"{r['density_bias']:+.1%}, tau0 {r['tau_view0']:.1f} (true {r['true_tau_view0']:.1f}), g {r['g']:.3f}, "
+              f"worst view cloud RMSE {r['worst_view_cloud_rel_rmse']:.1%}, {r['fit_s']:.0f} s")
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    cmd = sys.argv[1] if len(sys.argv) > 1 else "table"
+    seeds = [int(s) for s in sys.argv[2].split(",")] if len(sys.argv) > 2 else [0]
+    if cmd == "render":
+        size = int(sys.argv[3]) if len(sys.argv) > 3 else 48
+        spp = int(sys.argv[4]) if len(sys.argv) > 4 else 16
+        import drjit as dr
+
+        from cloudfit.mitsuba_export import mitsuba_module
+
+        mitsuba_module()
+        dr.set_thread_count(1)
+        for s in seeds:
+            render_cloud(s, size, spp)
+    elif cmd == "fit":
+        views = [int(v) for v in sys.argv[3].split(",")] if len(sys.argv) > 3 else [1, 2, 3, 5, 9]
+        iters = [int(v) for v in sys.argv[4].split(",")] if len(sys.argv) > 4 else [100, 120, 30]
+        for s in seeds:
+            for n in views:
+                fit_cloud(s, n, iters)
+    table()
+
+
+if __name__ == "__main__":
+    main()
