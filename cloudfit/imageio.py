@@ -183,9 +183,39 @@ def read_image_linear(path: str | os.PathLike, min_size: int | None = None) -> n
             w, h = im.size
             check_memory(float(w) * h * 3 * 8 * 3, f"decoding a {w}x{h} image", "use a smaller image")
             im = ImageOps.exif_transpose(im)
-            arr = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+            if im.mode in ("I;16", "I;16L", "I;16B", "I;16N", "I"):  # 16-bit grey: convert("RGB") would clip
+                grey = np.asarray(im, dtype=np.float64)
+                full = 65535.0 if im.mode != "I" or float(grey.max(initial=0.0)) <= 65535.0 else 4294967295.0
+                arr = np.repeat(np.clip(grey / full, 0.0, 1.0)[..., None], 3, -1)
+            else:
+                arr = np.asarray(to_srgb(im, str(p)), dtype=np.float64) / 255.0
     except (CloudfitInputError, MemoryBudgetError):
         raise
     except Exception as exc:
         raise CloudfitInputError(f"not a readable image ({exc})", file=str(p)) from None
     return srgb_to_linear(arr).astype(np.float32)
+
+
+def to_srgb(im, path: str = ""):
+    """An 8-bit RGB PIL image in sRGB: an embedded ICC profile other than sRGB (Display P3, Adobe
+    RGB, a camera's) is converted with LittleCMS (Pillow's ImageCms, perceptual intent); where the
+    profile cannot be used the pixels are read as sRGB with a warning."""
+    import io
+    import warnings
+
+    icc = im.info.get("icc_profile")
+    rgb = im.convert("RGB")
+    if not icc:
+        return rgb
+    try:
+        from PIL import ImageCms
+
+        src = ImageCms.ImageCmsProfile(io.BytesIO(icc))
+        name = (ImageCms.getProfileDescription(src) or "").strip()
+        if "srgb" in name.lower().replace(" ", ""):
+            return rgb
+        return ImageCms.profileToProfile(rgb, src, ImageCms.createProfile("sRGB"), outputMode="RGB")
+    except Exception as exc:  # a broken or non-RGB profile: say so, read as sRGB
+        warnings.warn(f"{path}: its embedded ICC profile could not be applied ({exc}); the pixels are read as sRGB",
+                      stacklevel=2)
+        return rgb

@@ -146,7 +146,10 @@ def read_mask_file(path: str | Path, shape: tuple[int, int]) -> tuple[np.ndarray
         with Image.open(p) as im:
             im = ImageOps.exif_transpose(im)
             size = im.size
-            m = im.convert("L")
+            if im.mode in ("I;16", "I;16L", "I;16B", "I;16N", "I"):  # 16-bit grey: convert("L") would clip
+                m = Image.fromarray(np.clip(np.asarray(im, dtype=np.float64) / 257.0 + 0.5, 0, 255).astype(np.uint8))
+            else:
+                m = im.convert("L")
             if size != (shape[1], shape[0]):
                 # the same picture at another resolution (same aspect) is resampled; anything else is
                 # a mask of another image
