@@ -1447,6 +1447,8 @@ def generate_command(args) -> int:
         return 0
     if not args.output:
         raise CloudfitInputError("no dataset directory", key="-o", expected="-o DATASET", got=None)
+    if args.rerender < 0:
+        raise CloudfitInputError("invalid value", key="--rerender", expected="K >= 0 samples to re-render", got=args.rerender)
     if args.verify:
         rep = verify(args.output, rerender=args.rerender, log=lambda s: print(f"[cloudfit] {s}", file=sys.stderr))
         for note in rep.notes:
@@ -1457,6 +1459,9 @@ def generate_command(args) -> int:
         rr = f", re-rendered {len(rep.rerendered)} bit-exact" if rep.ok and rep.rerendered else ""
         print(f"verified {rep.samples} samples, {rep.files} files{rr}: {status}")
         return 0 if rep.ok else 1
+    from cloudfit.imageio import check_writable
+
+    check_writable(Path(args.output) / "dataset.json", "dataset directory")
     overrides = {}
     if args.num_samples is not None:
         overrides["dataset.num_samples"] = args.num_samples

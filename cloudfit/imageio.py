@@ -46,13 +46,23 @@ def check_writable(path: str | os.PathLike, what: str = "output") -> Path:
     target = Path(path)
     parent = target.parent if str(target.parent) else Path(".")
     probe = parent
-    while not probe.exists():
+    while not probe.exists() and probe != probe.parent:
         probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise CloudfitInputError(f"cannot write the {what}: {probe} is a file, not a directory", file=str(target),
+                                 fix="choose a path whose folders are folders")
     if not os.access(probe, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)):
         raise CloudfitInputError(f"cannot write the {what} here", file=str(target),
                                  fix="choose a path in a writable directory")
     if target.exists() and target.is_dir() and target.suffix:
         raise CloudfitInputError(f"the {what} path is a directory", file=str(target))
+    try:  # permission bits do not tell everything (root, /proc, read-only mounts): try a file
+        fd, tmp = tempfile.mkstemp(prefix=".cloudfit-probe.", dir=probe)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise CloudfitInputError(f"cannot write the {what} here ({exc.strerror or exc})", file=str(target),
+                                 fix="choose a path in a writable directory") from None
     return target
 
 

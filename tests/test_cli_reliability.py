@@ -178,3 +178,45 @@ def test_blank_and_skyless_photos_get_one_line(tmp_path, capsys):
     Image.fromarray(grey).save(tmp_path / "grey.png")
     code, err, _ = _run(capsys, "fit", str(tmp_path / "grey.png"), "-o", str(tmp_path / "g"), "--quiet")
     assert code == 2 and len(err) == 1 and "no sky" in err[0] and "--mask" in err[0], err
+
+
+def test_a_second_fit_into_the_same_folder_leaves_no_stale_outputs(tmp_path, capsys):
+    """A fit ending early (no cloud) into the folder of an earlier fit left that fit's scene and
+    images beside the new report."""
+    import json
+
+    import numpy as np
+    import tomli_w
+
+    from cloudfit.fit.targets import random_cloud_scene
+    from cloudfit.imageio import write_exr
+
+    sd = random_cloud_scene(3, n_balls=3, size=16, resolution=16)
+    (tmp_path / "s.toml").write_text(tomli_w.dumps(sd))
+    assert main(["render", str(tmp_path / "s.toml"), "-o", str(tmp_path / "t.exr")]) == 0
+    out = tmp_path / "fit"
+    code, _, _ = _run(capsys, "fit", str(tmp_path / "t.exr"), "--scene", str(tmp_path / "s.toml"), "-o", str(out),
+                      "--quiet", "--iters", "2,2", "--set", "model=single", "--set", "poor_fit_rmse=0")
+    assert code == 0 and (out / "fitted_scene.toml").is_file() and (out / "fit.exr").is_file()
+    write_exr(tmp_path / "empty.exr", np.zeros((16, 16, 3), np.float32), np.zeros((16, 16), np.float32))
+    code, _, _ = _run(capsys, "fit", str(tmp_path / "empty.exr"), "--scene", str(tmp_path / "s.toml"), "-o", str(out),
+                      "--quiet")
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "no_cloud"
+    left = sorted(p.name for p in out.iterdir())
+    assert "fitted_scene.toml" not in left and "fit.exr" not in left and "side_by_side.png" not in left, left
+
+
+def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys):
+    """'-o /proc/out.exr' failed after rendering and named a temp file; '-o FILE/x.exr' raised
+    '[Errno 17] File exists' after the work; 'generate --rerender -1' was accepted."""
+    (tmp_path / "afile").write_text("x")
+    for target in ("/proc/out.exr", str(tmp_path / "afile" / "sub" / "out.exr")):
+        code, err, _ = _run(capsys, "render", "--preset", "cumulus", "-o", target)
+        assert code == 2 and len(err) == 1 and target in err[0] and "cannot write" in err[0], err
+    code, err, _ = _run(capsys, "fit", "-o", str(tmp_path / "afile" / "fit"), "--quiet")
+    assert code == 2 and len(err) == 1 and "is a file, not a directory" in err[0], err
+    code, err, _ = _run(capsys, "generate", "-o", str(tmp_path / "ds"), "--verify", "--rerender", "-1")
+    assert code == 2 and len(err) == 1 and "--rerender" in err[0], err
+    code, err, _ = _run(capsys, "generate", "-o", str(tmp_path / "afile" / "ds"), "-n", "1")
+    assert code == 2 and len(err) == 1 and "not a directory" in err[0], err

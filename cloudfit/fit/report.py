@@ -197,11 +197,13 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
         write_png_preview(out / "fit.png", result.fit_image, exp)
         write_png_preview(out / "target.png", target.image, exp)
         side_by_side(out / "side_by_side.png", target.image, result.fit_image, target.weight)
-        paths.update(exr=out / "fit.exr", png=out / "fit.png", side_by_side=out / "side_by_side.png")
+        paths.update(exr=out / "fit.exr", png=out / "fit.png", side_by_side=out / "side_by_side.png",
+                     target_png=out / "target.png")
         for i, ((vt, _), (vi, va)) in enumerate(zip((views or [])[1:], result.view_images[1:]), start=1):
             write_exr(out / f"fit_view{i}.exr", vi, va)
             side_by_side(out / f"side_by_side_view{i}.png", vt.image, vi, vt.weight)
             paths[f"exr_view{i}"] = out / f"fit_view{i}.exr"
+            paths[f"side_by_side_view{i}"] = out / f"side_by_side_view{i}.png"
     convergence_plot(out / "convergence.png", result.history,
                      f"{result.solver}: {result.status.name}, final loss {result.loss:.3g}")
     paths["convergence"] = out / "convergence.png"
@@ -209,4 +211,27 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
     with atomic_path(out / "report.json") as tmp:
         Path(tmp).write_text(json.dumps(rep, indent=1))
     paths["report"] = out / "report.json"
+    remove_stale_outputs(out, paths.values())
     return paths
+
+
+# every file name write_report may write: those this call did not write belong to an earlier fit
+OUTPUT_PATTERNS = ("fitted_scene.toml", "fit.exr", "fit.png", "target.png", "side_by_side.png", "convergence.png",
+                   "report.json", "fit_view*.exr", "side_by_side_view*.png")
+
+
+def remove_stale_outputs(out: Path, written) -> list:
+    """Delete the outputs of an earlier fit into the same folder that this fit did not write (a fit
+    that ends early, e.g. ``no_cloud``, must not leave the previous fit's scene and images beside
+    its report). Only cloudfit's own output names are touched. Returns the removed paths."""
+    import contextlib
+
+    keep = {Path(p).resolve() for p in written}
+    removed = []
+    for pattern in OUTPUT_PATTERNS:
+        for p in out.glob(pattern):
+            if p.is_file() and p.resolve() not in keep:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+                    removed.append(p)
+    return removed
