@@ -904,13 +904,16 @@ def prepare_output(out_dir: str | os.PathLike, cfg: DatasetConfig, allow_code_ch
     return root
 
 
-def _quick_check(sample_dir: Path) -> str | None:
-    """None when a committed sample looks whole (sample.json readable, every file of the right size)."""
+def _quick_check(sample_dir: Path, hashes: bool = False) -> str | None:
+    """None when a committed sample looks whole: sample.json readable, every file of the right size
+    and, with ``hashes``, of the recorded SHA-256 (a corrupted file of the same size)."""
     try:
         rec = json.loads((sample_dir / "sample.json").read_text(encoding="utf-8"))
         for name, info in rec["files"].items():
             if (sample_dir / name).stat().st_size != info["bytes"]:
                 return f"{name}: wrong size"
+            if hashes and _sha256_file(sample_dir / name) != info["sha256"]:
+                return f"{name}: SHA-256 differs from sample.json (corrupted)"
         if rec["id"] != sample_dir.name:
             return "sample.json id differs from the directory name"
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -918,13 +921,25 @@ def _quick_check(sample_dir: Path) -> str | None:
     return None
 
 
+def _is_ours(sample_dir: Path) -> bool:
+    """A directory cloudfit wrote: its sample.json parses and names this sample."""
+    try:
+        rec = json.loads((sample_dir / "sample.json").read_text(encoding="utf-8"))
+        return isinstance(rec, dict) and rec.get("id") == sample_dir.name and isinstance(rec.get("files"), dict)
+    except (OSError, ValueError):
+        return False
+
+
 def _is_sample_name(name: str) -> bool:
     return len(name) == ID_DIGITS and name.isdigit()
 
 
 def scan_samples(root: Path, num_samples: int, repair: bool = True, log: Callable[[str], None] | None = None) -> set[int]:
-    """Indices of the whole samples under ``root/samples``; with ``repair`` removes ``.tmp`` and
-    moves broken sample directories away (they are rendered again)."""
+    """Indices of the whole samples under ``root/samples`` (every file checked against its SHA-256);
+    with ``repair`` removes ``.tmp`` and broken sample directories that cloudfit wrote (they are
+    rendered again). A directory with a sample's name but no sample.json of that sample is not
+    ours: it is moved to ``root/unrecognised/`` (never deleted) and logged. Other entries of
+    ``samples/`` are logged and left alone."""
     log = log or (lambda s: None)
     tmp_root = root / ".tmp"
     if repair and tmp_root.exists():
@@ -938,12 +953,21 @@ def scan_samples(root: Path, num_samples: int, repair: bool = True, log: Callabl
         return done
     for entry in sorted(os.scandir(sdir), key=lambda e: e.name):
         if not _is_sample_name(entry.name):
+            log(f"samples/{entry.name} is not a cloudfit sample; left alone")
             continue
         idx = int(entry.name)
-        problem = _quick_check(Path(entry.path))
+        problem = _quick_check(Path(entry.path), hashes=True)
         if problem is None:
             if idx < num_samples:
                 done.add(idx)
+            continue
+        if repair and not _is_ours(Path(entry.path)):
+            keep = root / "unrecognised"
+            keep.mkdir(exist_ok=True)
+            dest = keep / f"{entry.name}-{secrets.token_hex(4)}"
+            os.replace(entry.path, dest)
+            log(f"samples/{entry.name} has no sample.json of that sample ({problem}); not cloudfit's: moved to {dest} "
+                f"(inspect and delete it); rendering sample {entry.name}")
             continue
         if repair:
             log(f"sample {entry.name} is broken ({problem}); rendering it again")

@@ -341,6 +341,37 @@ def test_resume_extends_and_repairs(tmp_path, reference):
         D.generate(D.parse_config(small(dataset__num_samples=5)), out, workers=1, progress=False, log=lambda s: None)
 
 
+def test_rerun_repairs_a_same_size_corruption_and_keeps_what_is_not_ours(tmp_path, reference):
+    """A corrupted sample file of the right size was kept by a rerun (only --verify found it); a
+    directory with a sample's name that cloudfit did not write was silently deleted."""
+    import json as _json
+
+    _, ref = reference
+    out = tmp_path / "ds"
+    D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=lambda s: None)
+    victim = out / "samples" / "0000002" / "image.png"
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte, same size
+    victim.write_bytes(bytes(data))
+    foreign = out / "samples" / "0000004"
+    import shutil as _sh
+
+    _sh.rmtree(foreign)
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("my own file")
+    (out / "samples" / "README").write_text("also mine")
+    logs: list[str] = []
+    rep = D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=logs.append)
+    assert rep.rendered == 2, logs
+    assert any("0000002 is broken" in s and "SHA-256" in s for s in logs), logs
+    moved = list((out / "unrecognised").iterdir())
+    assert len(moved) == 1 and (moved[0] / "notes.txt").read_text() == "my own file"
+    assert (out / "samples" / "README").read_text() == "also mine" and any("README" in s for s in logs)
+    ours = {k: v for k, v in tree_hashes(out).items() if k.startswith("samples/0")}
+    assert ours == {k: v for k, v in tree_hashes(ref).items() if k.startswith("samples/")}
+    assert _json.loads((out / "samples" / "0000002" / "sample.json").read_text())["id"] == "0000002"
+
+
 def test_second_concurrent_run_is_refused(tmp_path):
     out = tmp_path / "ds"
     cfg = D.parse_config(small(dataset__num_samples=1))
