@@ -76,8 +76,13 @@ def cmd_render(args) -> int:
         print(f"[cloudfit]   {k}: {v:.3f} s", file=sys.stderr)
     if res.info:
         print(f"[cloudfit]   info: {json.dumps(res.info, default=str)}", file=sys.stderr)
+    rgb = res.radiance.float().cpu().numpy()
+    if not np.isfinite(rgb).all():  # nothing is written: a bug, reported in one line
+        bar.close()
+        print(f"cloudfit: error: the render produced {int((~np.isfinite(rgb)).sum())} non-finite pixel values; "
+              f"nothing was written; please report this scene", file=sys.stderr)
+        return 1
     with _stage("write EXR and PNG", timings, bar):
-        rgb = res.radiance.float().cpu().numpy()
         layers = {}
         if cfg.output.aovs:
             layers["depth"] = res.depth.float().cpu().numpy()
@@ -88,8 +93,6 @@ def cmd_render(args) -> int:
         png = out.with_suffix(".png")
         write_png_preview(png, rgb, exposure)
     bar.close()
-    if not np.isfinite(rgb).all():
-        raise RuntimeError("render produced non-finite values; please report this scene")
     print(f"wrote {out} and {png} (PNG exposure {exposure:+.2f} stops); total {sum(timings.values()):.2f} s")
     return 0
 

@@ -33,13 +33,13 @@ class DensitySection:
     grid_lower: list | None = spec("vec3", None, unit="km", doc="lower corner of a .npy grid")
     grid_upper: list | None = spec("vec3", None, unit="km", doc="upper corner of a .npy grid")
     resolution: int = spec("int", 96, min=4, max=1024, doc="voxels along the longest axis when voxelising metaballs")
-    margin_voxels: float = spec("float", 1.0, min=0.0, doc="empty voxels around the balls")
-    density_scale: float = spec("float", 1.0, min=0.0, doc="multiplies every density")
+    margin_voxels: float = spec("float", 1.0, min=0.0, max=64.0, doc="empty voxels around the balls")
+    density_scale: float = spec("float", 1.0, min=0.0, max=1e6, doc="multiplies every density")
 
 
 @dataclass
 class MediumSection:
-    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, unit="km^-1", doc="extinction per unit density")
+    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, max=1e6, unit="km^-1", doc="extinction per unit density (clouds: 10-300; above 1e6 float32 renders overflow)")
     albedo: float = spec("float", 0.99, min=0.0, max=1.0, doc="single-scattering albedo")
     phase: str = spec("str", "cornette_shanks", choices=PHASE_MODELS, doc="phase function of the cloud particles")
     g: float = spec("float", 0.85, min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True, doc="asymmetry parameter (CS: the paper's g, not the mean cosine)")
@@ -66,9 +66,9 @@ class SkySection:
 
 @dataclass
 class CameraSection:
-    position: list = spec("vec3", unit="km", doc="eye position")
-    look_at: list = spec("vec3", unit="km", doc="point the camera looks at")
-    up: list = spec("vec3", [0.0, 0.0, 1.0], doc="up vector (not parallel to the view)")
+    position: list = spec("vec3", min=-1e6, max=1e6, unit="km", doc="eye position")
+    look_at: list = spec("vec3", min=-1e6, max=1e6, unit="km", doc="point the camera looks at")
+    up: list = spec("vec3", [0.0, 0.0, 1.0], min=-1e6, max=1e6, doc="up vector (not parallel to the view)")
     fov_deg: float = spec("float", 40.0, min=0.0, max=179.0, min_exclusive=True, unit="deg", doc="vertical field of view")
     width: int = spec("int", 128, min=1, max=16384, unit="px", doc="image width")
     height: int = spec("int", 128, min=1, max=16384, unit="px", doc="image height")
@@ -214,9 +214,9 @@ def _check_ball(ball: Any, i: int, file: str | None) -> None:
             raise CloudfitInputError("missing key", file=file, key=f"{where}.{k}", fix=f"add {k} to the ball")
     from cloudfit.config import _check_value
 
-    _check_value(ball["centre"], dict(kind="vec3", min=None, max=None, min_exclusive=False, max_exclusive=False, choices=None, unit="km"), f"{where}.centre", file)
-    _check_value(ball["radius"], dict(kind="float", min=0.0, max=None, min_exclusive=True, max_exclusive=False, choices=None, unit="km"), f"{where}.radius", file)
-    _check_value(ball["density"], dict(kind="float", min=0.0, max=None, min_exclusive=False, max_exclusive=False, choices=None, unit=""), f"{where}.density", file)
+    _check_value(ball["centre"], dict(kind="vec3", min=-1e6, max=1e6, min_exclusive=False, max_exclusive=False, choices=None, unit="km"), f"{where}.centre", file)
+    _check_value(ball["radius"], dict(kind="float", min=0.0, max=1e6, min_exclusive=True, max_exclusive=False, choices=None, unit="km"), f"{where}.radius", file)
+    _check_value(ball["density"], dict(kind="float", min=0.0, max=1e6, min_exclusive=False, max_exclusive=False, choices=None, unit=""), f"{where}.density", file)
 
 
 def load_scene(path: str | Path) -> SceneConfig:
@@ -327,7 +327,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
         sun_dir = t(s.direction)
         sun_dir = sun_dir / sun_dir.norm()
     else:
-        sun_dir = direction_from_angles(t(s.elevation_deg), t(s.azimuth_deg))
+        sun_dir = direction_from_angles(t(s.elevation_deg), t(math.fmod(s.azimuth_deg, 360.0)))
     sky_cfg = cfg.sky
     if sky_cfg.model == "constant":
         sky = ConstantSky(t(sky_cfg.radiance), None if sky_cfg.ground_radiance is None else t(sky_cfg.ground_radiance))

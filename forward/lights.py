@@ -16,7 +16,10 @@ def direction_from_angles(elevation_deg, azimuth_deg) -> torch.Tensor:
     """Unit vector towards a body at ``elevation`` above the horizon (degrees) and ``azimuth``
     measured counter-clockwise from world +x towards +y (degrees). Accepts tensors (differentiable)."""
     el = torch.deg2rad(torch.as_tensor(elevation_deg, dtype=torch.get_default_dtype()))
-    az = torch.deg2rad(torch.as_tensor(azimuth_deg, dtype=el.dtype))
+    if not isinstance(azimuth_deg, torch.Tensor):  # any finite angle: reduced exactly in float64 first
+        azimuth_deg = math.fmod(float(azimuth_deg), 360.0)
+    az_deg = torch.as_tensor(azimuth_deg, dtype=el.dtype)
+    az = torch.deg2rad(torch.remainder(az_deg, 360.0))  # |az| of 1e38 would leave cos/sin no precision
     return torch.stack((torch.cos(el) * torch.cos(az), torch.cos(el) * torch.sin(az), torch.sin(el)), -1)
 
 

@@ -64,3 +64,28 @@ def test_batch_sources_are_checked(tmp_path, capsys):
     (empty / "x.png").write_bytes(b"")
     (empty / "x.mask.png").write_bytes(b"")
     assert [t["name"] for t in list_targets(empty)] == ["x"] and list_targets(empty)[0]["mask"].endswith("x.mask.png")
+
+
+def test_batch_on_a_local_ray_cluster_matches_the_in_process_batch(tmp_path):
+    """--ray local: the fits run as Ray tasks (the checkout shipped as the runtime_env) and give the
+    same fitted scenes, byte for byte, as the in-process batch (one torch thread each)."""
+    pytest.importorskip("ray")
+    import ray
+
+    from cloudfit.fit import FitOptions
+    from cloudfit.fit.batch import run_batch
+
+    src = tmp_path / "targets"
+    src.mkdir()
+    _make(src, "a", 1)
+    _make(src, "b", 2)
+    opts = FitOptions(iters=[3, 3], levels=1, model="scene", uncertainty=False, poor_fit_rmse=0)
+    local = run_batch(src, tmp_path / "local", opts, log=lambda m: None)
+    try:
+        remote = run_batch(src, tmp_path / "ray", opts, ray_address="local", log=lambda m: None)
+    finally:
+        ray.shutdown()
+    assert [r["status"] for r in remote] == [r["status"] for r in local] and all(not r["error"] for r in remote)
+    for n in ("a", "b"):
+        assert (tmp_path / "ray" / n / "fitted_scene.toml").read_bytes() == \
+            (tmp_path / "local" / n / "fitted_scene.toml").read_bytes()
