@@ -7,14 +7,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 
 from cloudfit.errors import CloudfitInputError
+from cloudfit.logs import cli_logging
+
+_log = logging.getLogger("cloudfit.cli")
 
 
 def _stage(name: str, timings: dict, bar=None):
-    """Time a stage, print its duration on stderr and advance the stage progress bar."""
+    """Time a stage, log its duration and advance the stage progress bar."""
 
     class _S:
         def __enter__(self):
@@ -28,9 +32,7 @@ def _stage(name: str, timings: dict, bar=None):
             if exc[0] is None:
                 if bar is not None:
                     bar.update(1)
-                    bar.write(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr)
-                else:
-                    print(f"[cloudfit] {name}: {dt:.2f} s", file=sys.stderr, flush=True)
+                _log.info(f"{name}: {dt:.2f} s")
 
     return _S()
 
@@ -44,7 +46,7 @@ def cmd_render(args) -> int:
     from cloudfit.scene import build_scene, load_scene, parse_scene
     from forward.render import render
 
-    from tqdm import tqdm
+    from cloudfit.logs import progress_bar
 
     timings: dict[str, float] = {}
     if args.threads is not None:
@@ -54,7 +56,7 @@ def cmd_render(args) -> int:
     out = check_writable(args.output, "EXR output")
     if out.suffix.lower() != ".exr":
         raise CloudfitInputError("output must be an .exr file", file=str(out), expected="*.exr", got=out.suffix)
-    bar = tqdm(total=4, unit="stage", file=sys.stderr, leave=False, disable=None)
+    bar = progress_bar(4, "render", "stage", leave=False)
     with _stage("load scene", timings, bar):
         if args.preset:
             cfg = parse_scene(preset(args.preset), file=f"preset:{args.preset}")
@@ -73,9 +75,9 @@ def cmd_render(args) -> int:
     with _stage("render", timings, bar), torch.no_grad():
         res = render(st.density, st.medium, st.sun, st.sky, st.camera, st.settings, hull)
     for k, v in res.timings.items():
-        print(f"[cloudfit]   {k}: {v:.3f} s", file=sys.stderr)
+        _log.info(f"  {k}: {v:.3f} s")
     if res.info:
-        print(f"[cloudfit]   info: {json.dumps(res.info, default=str)}", file=sys.stderr)
+        _log.info(f"  info: {json.dumps(res.info, default=str)}")
     rgb = res.radiance.float().cpu().numpy()
     if not np.isfinite(rgb).all():  # nothing is written: a bug, reported in one line
         bar.close()
@@ -98,25 +100,13 @@ def cmd_render(args) -> int:
 
 
 def _apply_override(cfg, text: str):
-    """``--set section.key=value`` (value parsed as TOML)."""
-    import tomllib
-
+    """``--set section.key=value`` (value parsed as TOML; ``cloudfit.config.apply_set``)."""
+    from cloudfit.config import apply_set, parse_set
     from cloudfit.scene import parse_scene
 
-    if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise CloudfitInputError("bad --set", key="--set", expected="section.key=value", got=text)
-    path, value = text.split("=", 1)
-    section, key = path.split(".", 1)
-    data = cfg.to_dict()
-    try:
-        parsed = tomllib.loads(f"v = {value}")["v"]
-    except tomllib.TOMLDecodeError:
-        parsed = value
-    if isinstance(data.get(section), list):  # [[camera]]: the override applies to every view
-        for entry in data[section]:
-            entry[key] = parsed
-    else:
-        data.setdefault(section, {})[key] = parsed
+    parts, _ = parse_set(text)
+    section, key = parts[0], ".".join(parts[1:])
+    data = apply_set(cfg.to_dict(), text, file=cfg.source)
     if section == "sun":  # the sun is given one way: the override replaces the other
         if key == "direction":
             data["sun"].pop("elevation_deg", None)
@@ -239,22 +229,16 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit metaballs, g, albedo (and more) to a target image",
                        description="Fit cloud parameters to a target render (EXR/PNG with known camera) or photo. "
                                    "With no TARGET, fits the built-in synthetic target.")
-    try:
-        from cloudfit.fit.cli import add_fit_arguments
+    from cloudfit.fit.cli import add_fit_arguments  # torch-free: the parser never loads torch
 
-        add_fit_arguments(f)
-    except ImportError:  # pragma: no cover
-        pass
+    add_fit_arguments(f)
     f.set_defaults(func=cmd_fit)
 
     g = sub.add_parser("generate", help="generate a synthetic training dataset",
                        description="Draw scenes from a config, render them, write images, labels and AOVs, resumable.")
-    try:
-        from cloudfit.dataset import add_generate_arguments
+    from cloudfit.dataset import add_generate_arguments  # torch-free too
 
-        add_generate_arguments(g)
-    except ImportError:  # pragma: no cover
-        pass
+    add_generate_arguments(g)
     g.set_defaults(func=cmd_generate)
     return p
 
@@ -266,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        return int(args.func(args) or 0)
+        with cli_logging():
+            return int(args.func(args) or 0)
     except (CloudfitInputError, OSError) as exc:
         print(f"cloudfit: error: {exc}", file=sys.stderr)
         return 2

@@ -126,3 +126,44 @@ def section_doc(cls) -> list[tuple[str, str, str, str, str]]:
             default = "required"
         rows.append((f.name, m["kind"], default, m["unit"], m["doc"]))
     return rows
+
+
+def parse_set(text: str, *, dotted: bool = True) -> tuple[list[str], Any]:
+    """One ``--set KEY=VALUE`` (the same syntax for ``render``, ``fit`` and ``generate``): the key
+    split at dots (``section.key``; with ``dotted=False`` a bare ``key`` is allowed too) and the
+    value parsed as TOML (``0.8``, ``[1, 2]``, ``"auto"``), a bare word read as a string."""
+    import tomllib
+
+    key, eq, value = text.partition("=")
+    parts = [p.strip() for p in key.split(".")]
+    if not eq or not all(parts) or (dotted and len(parts) < 2):
+        raise CloudfitInputError("bad --set", key="--set", expected="section.key=value" if dotted else "key=value",
+                                 got=text)
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return parts, parsed
+
+
+def apply_set(data: dict, text: str, *, file: str | None = None) -> dict:
+    """Apply one ``--set section.key=value`` to a configuration dictionary in place (and return it).
+    A section that is an array of tables (``[[camera]]``) takes the value in every entry."""
+    parts, value = parse_set(text)
+    node: Any = data
+    for i, name in enumerate(parts[:-1]):
+        if isinstance(node, list):
+            for entry in node:
+                apply_set(entry, ".".join(parts[i:]) + "=" + text.partition("=")[2], file=file)
+            return data
+        nxt = node.setdefault(name, {})
+        if not isinstance(nxt, (dict, list)):
+            raise CloudfitInputError("must be a table", file=file, key=".".join(parts[: i + 1]),
+                                     expected="a [section] table", got=type(nxt).__name__)
+        node = nxt
+    if isinstance(node, list):
+        for entry in node:
+            entry[parts[-1]] = value
+    else:
+        node[parts[-1]] = value
+    return data

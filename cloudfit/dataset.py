@@ -35,6 +35,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import secrets
@@ -50,7 +51,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from cloudfit.config import _check_value, parse_section, section_doc, spec
+from cloudfit.config import _check_value, apply_set, parse_section, section_doc, spec
 from cloudfit.errors import CloudfitInputError
 
 FORMAT_VERSION = 1
@@ -61,6 +62,8 @@ CRASH_ENV = "CLOUDFIT_DATASET_CRASH_AT"  # tests: "<point>:<n>" makes the n-th p
 # --------------------------------------------------------------------------------------------------
 # Distributions
 # --------------------------------------------------------------------------------------------------
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -376,9 +379,11 @@ def _check_combinations(cfg: DatasetConfig, file: str | None) -> None:
                                  expected="fov_deg x fill < 179 deg", got=[fov_hi, fill_hi])
 
 
-def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None) -> DatasetConfig:
+def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None,
+                sets: list[str] | None = None) -> DatasetConfig:
     """Read and validate a dataset TOML (None: the embedded default config). ``overrides`` maps
-    "section.key" to a value applied before validation."""
+    "section.key" to a value, ``sets`` are ``--set section.key=value`` strings
+    (``cloudfit.config.apply_set``), both applied before validation."""
     if path is None:
         data, file = tomllib.loads(DEFAULT_CONFIG_TOML), "(default config)"
     else:
@@ -395,6 +400,8 @@ def load_config(path: str | os.PathLike | None = None, overrides: dict | None = 
         if not isinstance(data.get(section, {}), dict):
             raise CloudfitInputError("must be a table", file=file, key=section)
         data.setdefault(section, {})[key] = value
+    for text in sets or []:
+        apply_set(data, text, file=file)
     return parse_config(data, file=file)
 
 
@@ -836,21 +843,9 @@ def _dataset_record(cfg: DatasetConfig) -> dict:
 
 
 def _write_atomic(path: Path, data: bytes, fsync: bool = True) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        from cloudfit.fsutil import publish_mode
+    from cloudfit.fsutil import write_atomic
 
-        publish_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, data, fsync=fsync)
 
 
 def _config_without_count(d: dict) -> dict:
@@ -934,18 +929,17 @@ def _is_sample_name(name: str) -> bool:
     return len(name) == ID_DIGITS and name.isdigit()
 
 
-def scan_samples(root: Path, num_samples: int, repair: bool = True, log: Callable[[str], None] | None = None) -> set[int]:
+def scan_samples(root: Path, num_samples: int, repair: bool = True) -> set[int]:
     """Indices of the whole samples under ``root/samples`` (every file checked against its SHA-256);
     with ``repair`` removes ``.tmp`` and broken sample directories that cloudfit wrote (they are
     rendered again). A directory with a sample's name but no sample.json of that sample is not
     ours: it is moved to ``root/unrecognised/`` (never deleted) and logged. Other entries of
     ``samples/`` are logged and left alone."""
-    log = log or (lambda s: None)
     tmp_root = root / ".tmp"
     if repair and tmp_root.exists():
         stale = list(tmp_root.iterdir())
         if stale:
-            log(f"removing {len(stale)} unfinished sample(s) left in {tmp_root}")
+            _log.info(f"removing {len(stale)} unfinished sample(s) left in {tmp_root}")
         shutil.rmtree(tmp_root, ignore_errors=True)
     done: set[int] = set()
     sdir = root / "samples"
@@ -953,7 +947,7 @@ def scan_samples(root: Path, num_samples: int, repair: bool = True, log: Callabl
         return done
     for entry in sorted(os.scandir(sdir), key=lambda e: e.name):
         if not _is_sample_name(entry.name):
-            log(f"samples/{entry.name} is not a cloudfit sample; left alone")
+            _log.info(f"samples/{entry.name} is not a cloudfit sample; left alone")
             continue
         idx = int(entry.name)
         problem = _quick_check(Path(entry.path), hashes=True)
@@ -966,11 +960,11 @@ def scan_samples(root: Path, num_samples: int, repair: bool = True, log: Callabl
             keep.mkdir(exist_ok=True)
             dest = keep / f"{entry.name}-{secrets.token_hex(4)}"
             os.replace(entry.path, dest)
-            log(f"samples/{entry.name} has no sample.json of that sample ({problem}); not cloudfit's: moved to {dest} "
+            _log.info(f"samples/{entry.name} has no sample.json of that sample ({problem}); not cloudfit's: moved to {dest} "
                 f"(inspect and delete it); rendering sample {entry.name}")
             continue
         if repair:
-            log(f"sample {entry.name} is broken ({problem}); rendering it again")
+            _log.info(f"sample {entry.name} is broken ({problem}); rendering it again")
             tmp_root.mkdir(exist_ok=True)
             trash = tmp_root / f"broken-{entry.name}-{secrets.token_hex(4)}"
             os.replace(entry.path, trash)
@@ -1221,13 +1215,12 @@ class GenerateReport:
 
 
 def generate(cfg: DatasetConfig, out_dir: str | os.PathLike, workers: int | None = None, ray_address: str | None = None,
-             progress: bool = True, allow_code_change: bool = False, log: Callable[[str], None] | None = None,
+             progress: bool = True, allow_code_change: bool = False,
              on_sample: Callable[[SampleFiles], None] | None = None) -> GenerateReport:
     """Make (or finish) the dataset of ``cfg`` in ``out_dir``: validate the output before rendering,
     render the missing samples with ``workers`` local processes (1: in this process) or on Ray
     (``ray_address`` "local" starts a local Ray), commit each atomically, then write the manifest.
     ``on_sample(sample)`` is called after each commit (e.g. for timing)."""
-    log = log or (lambda s: print(f"[cloudfit] {s}", file=sys.stderr, flush=True))
     workers = default_workers() if workers is None else int(workers)
     if workers < 1:
         raise CloudfitInputError("invalid worker count", key="--workers", expected=">= 1", got=workers)
@@ -1241,14 +1234,14 @@ def generate(cfg: DatasetConfig, out_dir: str | os.PathLike, workers: int | None
                 + list(root.glob(".dataset.json.*.tmp")):
             with contextlib.suppress(FileNotFoundError):
                 stale.unlink()
-            log(f"{root}: removed {stale.name}, left by an interrupted write")
-        done = scan_samples(root, n, repair=True, log=log)
+            _log.info(f"{root}: removed {stale.name}, left by an interrupted write")
+        done = scan_samples(root, n, repair=True)
         todo = [i for i in range(n) if i not in done]
         if todo:  # the manifest exists only while the dataset is complete
             for name in ("manifest.jsonl", "manifest.parquet"):
                 with contextlib.suppress(FileNotFoundError):
                     (root / name).unlink()
-        log(f"{root}: {len(done)} of {n} samples present, rendering {len(todo)}"
+        _log.info(f"{root}: {len(done)} of {n} samples present, rendering {len(todo)}"
             + (f" on Ray ({ray_address})" if ray_address else f" with {workers} worker(s)" if todo else ""))
         t0 = time.perf_counter()
         stages: dict[str, float] = {}
@@ -1284,27 +1277,15 @@ def generate(cfg: DatasetConfig, out_dir: str | os.PathLike, workers: int | None
         shutil.rmtree(root / ".tmp", ignore_errors=True)
     if todo:
         per = ", ".join(f"{k} {v / len(todo):.3f} s" for k, v in stages.items())
-        log(f"rendered {len(todo)} samples in {seconds:.1f} s ({60 * len(todo) / max(seconds, 1e-9):.1f} samples/min); "
+        _log.info(f"rendered {len(todo)} samples in {seconds:.1f} s ({60 * len(todo) / max(seconds, 1e-9):.1f} samples/min); "
             f"per sample (summed over workers): {per}")
     return GenerateReport(root, n, len(done), len(todo), seconds, stages)
 
 
 def _progress(total: int, initial: int, enabled: bool):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        enabled = False
-    if not enabled:
-        class _Null:
-            def update(self, k: int) -> None:
-                pass
+    from cloudfit.logs import progress_bar
 
-            def close(self) -> None:
-                pass
-
-        return _Null()
-    return tqdm(total=total, initial=initial, unit="sample", dynamic_ncols=True, file=sys.stderr, smoothing=0.1,
-                desc="generate")
+    return progress_bar(total, "generate", "sample", initial=initial, enabled=enabled)
 
 
 def _probe_scene(cfg: DatasetConfig) -> None:
@@ -1356,12 +1337,10 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def verify(out_dir: str | os.PathLike, rerender: int = 0, rerender_seed: int | None = None,
-           log: Callable[[str], None] | None = None) -> VerifyReport:
+def verify(out_dir: str | os.PathLike, rerender: int = 0, rerender_seed: int | None = None) -> VerifyReport:
     """Check a dataset: dataset.json, the manifest against ``samples/`` (no missing, extra or
     duplicate sample), every file's SHA-256 against sample.json and the manifest, and re-render
     ``rerender`` randomly chosen samples to prove their files are reproduced bit for bit."""
-    log = log or (lambda s: None)
     root = Path(out_dir)
     problems: list[str] = []
     notes: list[str] = []
@@ -1428,7 +1407,7 @@ def verify(out_dir: str | os.PathLike, rerender: int = 0, rerender_seed: int | N
             notes.append("re-render: this code differs from the code that made the dataset (dataset.json "
                          "code_version), so re-rendered files need not match")
         for i in chosen:
-            log(f"re-rendering sample {sample_id(i)}")
+            _log.info(f"re-rendering sample {sample_id(i)}")
             s = render_sample_files(cfg, cfg.dataset.seed, i)
             for name, data in sorted(s.files.items()):
                 want = rows[i]["files"].get(name)
@@ -1457,15 +1436,17 @@ def add_generate_arguments(p) -> None:
                    "every file's SHA-256, and --rerender random samples bit for bit")
     p.add_argument("--rerender", type=int, default=2, metavar="K", help="with --verify: samples to re-render (default 2)")
     p.add_argument("--allow-code-change", action="store_true", help="resume a dataset made by other code")
-    p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit; with --config, "
-                   "that config with every default filled in")
+    p.add_argument("--print-config", action="store_true", help="print the embedded default config and exit; with --config "
+                   "or --set, that config with every default filled in")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a config key, value in TOML syntax (repeatable), e.g. --set medium.g='[0.8, 0.9]'")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def generate_command(args) -> int:
     if args.print_config:
-        if args.config:
-            print(tomllib_dumps(load_config(args.config).to_dict()), end="")
+        if args.config or args.set:
+            print(tomllib_dumps(load_config(args.config, sets=args.set).to_dict()), end="")
         else:
             print(DEFAULT_CONFIG_TOML, end="")
         return 0
@@ -1474,7 +1455,7 @@ def generate_command(args) -> int:
     if args.rerender < 0:
         raise CloudfitInputError("invalid value", key="--rerender", expected="K >= 0 samples to re-render", got=args.rerender)
     if args.verify:
-        rep = verify(args.output, rerender=args.rerender, log=lambda s: print(f"[cloudfit] {s}", file=sys.stderr))
+        rep = verify(args.output, rerender=args.rerender)
         for note in rep.notes:
             print(f"NOTE {note}")
         for prob in rep.problems:
@@ -1491,7 +1472,7 @@ def generate_command(args) -> int:
         overrides["dataset.num_samples"] = args.num_samples
     if args.seed is not None:
         overrides["dataset.seed"] = args.seed
-    cfg = load_config(args.config, overrides)
+    cfg = load_config(args.config, overrides, sets=args.set)
     try:
         rep = generate(cfg, args.output, workers=args.workers, ray_address=args.ray, progress=not args.quiet,
                        allow_code_change=args.allow_code_change)

@@ -18,27 +18,11 @@ from cloudfit.errors import CloudfitInputError
 
 
 def atomic_path(path: str | os.PathLike):
-    """Context manager yielding a temporary path next to ``path``; moved onto ``path`` on success."""
-    from contextlib import contextmanager
+    """Context manager yielding a temporary path next to ``path``; moved onto ``path`` on success
+    (``cloudfit.fsutil.atomic_path``, the one atomic-write helper)."""
+    from cloudfit.fsutil import atomic_path as _atomic_path
 
-    @contextmanager
-    def _cm():
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix or ".tmp", dir=target.parent)
-        os.close(fd)
-        try:
-            yield tmp
-            from cloudfit.fsutil import publish_mode
-
-            publish_mode(tmp)
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-
-    return _cm()
+    return _atomic_path(path)
 
 
 def check_writable(path: str | os.PathLike, what: str = "output") -> Path:
@@ -159,7 +143,9 @@ def write_png_preview(path: str | os.PathLike, rgb: np.ndarray, exposure: float 
 
 def auto_exposure(rgb: np.ndarray, percentile: float = 99.0) -> float:
     """Exposure in stops that maps the given luminance percentile to 0.9."""
-    lum = 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
+    from forward.colour import luminance
+
+    lum = luminance(rgb)
     level = float(np.percentile(lum, percentile))
     return float(np.log2(0.9 / level)) if level > 0 else 0.0
 

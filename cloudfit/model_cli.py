@@ -8,9 +8,7 @@ frames the cloud from slightly below its middle.
 from __future__ import annotations
 
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
@@ -51,20 +49,9 @@ def scene_dict(metaballs_file: str, balls: Metaballs, resolution: int = 96) -> d
 
 
 def _write_text_atomic(path: pathlib.Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        from cloudfit.fsutil import publish_mode
+    from cloudfit.fsutil import write_atomic
 
-        publish_mode(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, text)
 
 
 def model_command(cloud_type: str, seed: int, output: str, n_balls: int | None = None, levels: int | None = None,

@@ -55,7 +55,7 @@ def run_one(name: str, overrides: dict, n: int, workers: int, repeat: int = 0) -
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="cf-throughput-") as tmp:
         t0 = time.perf_counter()
-        rep = generate(cfg, Path(tmp) / "ds", workers=workers, progress=False, log=lambda s: None,
+        rep = generate(cfg, Path(tmp) / "ds", workers=workers, progress=False,
                        on_sample=lambda s: stamps.append(time.perf_counter()))
         wall = time.perf_counter() - t0
     steady = float("nan")

@@ -190,7 +190,8 @@ def rgb_to_xyz(rgb: torch.Tensor) -> torch.Tensor:
 
 
 def luminance(rgb: torch.Tensor) -> torch.Tensor:
-    """CIE Y of linear sRGB (..., 3) -> (...)."""
+    """CIE Y of linear sRGB (..., 3) -> (...) (Rec. 709 / sRGB primaries, D65). The project's one
+    luminance: it takes numpy arrays as well as tensors (only indexing and products are used)."""
     return rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
 
 

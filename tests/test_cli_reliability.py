@@ -220,3 +220,33 @@ def test_unwritable_outputs_are_refused_before_any_work(tmp_path, capsys):
     assert code == 2 and len(err) == 1 and "--rerender" in err[0], err
     code, err, _ = _run(capsys, "generate", "-o", str(tmp_path / "afile" / "ds"), "-n", "1")
     assert code == 2 and len(err) == 1 and "not a directory" in err[0], err
+
+
+def test_generate_takes_set_like_render_and_fit(tmp_path, capsys):
+    """One ``--set section.key=value`` syntax for render, fit and generate (generate had none)."""
+    import tomllib
+
+    assert main(["generate", "--print-config", "--set", "medium.g=0.8", "--set", "dataset.num_samples=3"]) == 0
+    printed = tomllib.loads(capsys.readouterr().out)
+    assert printed["medium"]["g"] == 0.8 and printed["dataset"]["num_samples"] == 3
+    for bad, words in ((["--set", "medium.gg=0.8"], "'medium.gg': unknown key"),
+                       (["--set", "medium.g=2"], "'medium.g': invalid value"),
+                       (["--set", "medium"], "expected section.key=value")):
+        assert main(["generate", "-o", str(tmp_path / "ds"), *bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and words in err, err
+    assert not (tmp_path / "ds" / "samples").exists()
+
+
+def test_library_logs_instead_of_printing(tmp_path, capsys, caplog):
+    """From Python nothing is printed: messages go to the ``cloudfit`` loggers (the CLI shows them)."""
+    import logging
+
+    from cloudfit import dataset as D
+
+    cfg = D.load_config(None, sets=["dataset.num_samples=1", "camera.width=24", "camera.height=16"])
+    caplog.set_level(logging.INFO, logger="cloudfit")
+    D.generate(cfg, tmp_path / "ds", workers=1, progress=True)
+    out = capsys.readouterr()
+    assert out.out == "" and out.err == ""
+    assert any("samples present" in m for m in caplog.messages)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import logging
 import os
 import shutil
 import signal
@@ -284,7 +285,7 @@ def test_generate_verify_and_detect_damage(tmp_path, reference):
     _, ref = reference
     cfg = D.parse_config(SMALL)
     out = tmp_path / "ds"
-    rep = D.generate(cfg, out, workers=1, progress=False, log=lambda s: None)
+    rep = D.generate(cfg, out, workers=1, progress=False)
     assert rep.rendered == 10 and rep.already_done == 0
     assert tree_hashes(out) == tree_hashes(ref)  # in-process here == CLI run in a fresh process
     rows = D.read_manifest(out)
@@ -301,7 +302,7 @@ def test_generate_verify_and_detect_damage(tmp_path, reference):
 
     # rerun: nothing to do, nothing changes
     before = tree_hashes(out)
-    assert D.generate(cfg, out, workers=1, progress=False, log=lambda s: None).rendered == 0
+    assert D.generate(cfg, out, workers=1, progress=False).rendered == 0
     assert tree_hashes(out) == before
 
     ok = D.verify(out, rerender=2, rerender_seed=0)
@@ -324,31 +325,32 @@ def test_generate_verify_and_detect_damage(tmp_path, reference):
     assert "0000010" in text
 
 
-def test_resume_extends_and_repairs(tmp_path, reference):
+def test_resume_extends_and_repairs(tmp_path, reference, caplog):
     _, ref = reference
     out = tmp_path / "ds"
-    D.generate(D.parse_config(small(dataset__num_samples=4)), out, workers=1, progress=False, log=lambda s: None)
+    D.generate(D.parse_config(small(dataset__num_samples=4)), out, workers=1, progress=False)
     # a broken sample (as a bug or a disk error could leave) and a stale temporary directory
     (out / "samples" / "0000001" / "image.png").write_bytes(b"truncated")
     (out / ".tmp" / "0000003-1-abcd").mkdir(parents=True)
     (out / ".tmp" / "0000003-1-abcd" / "image.exr").write_bytes(b"half")
-    logs: list[str] = []
-    rep = D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=logs.append)
+    caplog.set_level(logging.INFO, logger="cloudfit")
+    rep = D.generate(D.parse_config(SMALL), out, workers=1, progress=False)
+    logs = caplog.messages
     assert rep.already_done == 3 and rep.rendered == 7
     assert any("broken" in s for s in logs) and any("unfinished" in s for s in logs)
     assert tree_hashes(out) == tree_hashes(ref)  # same as one uninterrupted run of 10
     with pytest.raises(CloudfitInputError, match="more samples"):
-        D.generate(D.parse_config(small(dataset__num_samples=5)), out, workers=1, progress=False, log=lambda s: None)
+        D.generate(D.parse_config(small(dataset__num_samples=5)), out, workers=1, progress=False)
 
 
-def test_rerun_repairs_a_same_size_corruption_and_keeps_what_is_not_ours(tmp_path, reference):
+def test_rerun_repairs_a_same_size_corruption_and_keeps_what_is_not_ours(tmp_path, reference, caplog):
     """A corrupted sample file of the right size was kept by a rerun (only --verify found it); a
     directory with a sample's name that cloudfit did not write was silently deleted."""
     import json as _json
 
     _, ref = reference
     out = tmp_path / "ds"
-    D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=lambda s: None)
+    D.generate(D.parse_config(SMALL), out, workers=1, progress=False)
     victim = out / "samples" / "0000002" / "image.png"
     data = bytearray(victim.read_bytes())
     data[len(data) // 2] ^= 0xFF  # one flipped byte, same size
@@ -360,8 +362,9 @@ def test_rerun_repairs_a_same_size_corruption_and_keeps_what_is_not_ours(tmp_pat
     foreign.mkdir()
     (foreign / "notes.txt").write_text("my own file")
     (out / "samples" / "README").write_text("also mine")
-    logs: list[str] = []
-    rep = D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=logs.append)
+    caplog.set_level(logging.INFO, logger="cloudfit")
+    rep = D.generate(D.parse_config(SMALL), out, workers=1, progress=False)
+    logs = caplog.messages
     assert rep.rendered == 2, logs
     assert any("0000002 is broken" in s and "SHA-256" in s for s in logs), logs
     moved = list((out / "unrecognised").iterdir())
@@ -380,7 +383,7 @@ def test_second_concurrent_run_is_refused(tmp_path):
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         with pytest.raises(CloudfitInputError, match="another cloudfit generate"):
-            D.generate(cfg, out, workers=1, progress=False, log=lambda s: None)
+            D.generate(cfg, out, workers=1, progress=False)
     finally:
         os.close(fd)
 
@@ -489,7 +492,7 @@ def test_missing_ray_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", fake_import)
     with pytest.raises(CloudfitInputError, match=r"cloudfit\[ray\]"):
         D.generate(D.parse_config(small(dataset__num_samples=1)), tmp_path / "ds", ray_address="local",
-                   progress=False, log=lambda s: None)
+                   progress=False)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -569,7 +572,7 @@ def test_atmosphere_sky_sample_and_example_config():
     assert scene["sky"]["model"] == "atmosphere"
 
 
-def test_interrupted_manifest_writes_are_reported_and_cleaned(tmp_path, reference):
+def test_interrupted_manifest_writes_are_reported_and_cleaned(tmp_path, reference, caplog):
     """generate killed while writing manifest.jsonl / dataset.json leaves .*.tmp files: verify names
     them, a rerun removes them (they are the dataset's own) and verify passes again."""
     import shutil
@@ -581,7 +584,7 @@ def test_interrupted_manifest_writes_are_reported_and_cleaned(tmp_path, referenc
     (out / ".dataset.json.def456.tmp").write_text("{")
     rep = D.verify(out)
     assert not rep.ok and any("interrupted writes" in p for p in rep.problems), rep.problems
-    logs = []
-    assert D.generate(D.parse_config(SMALL), out, workers=1, progress=False, log=logs.append).rendered == 0
-    assert not list(out.glob(".*.tmp")) and any("interrupted write" in line for line in logs)
+    caplog.set_level(logging.INFO, logger="cloudfit")
+    assert D.generate(D.parse_config(SMALL), out, workers=1, progress=False).rendered == 0
+    assert not list(out.glob(".*.tmp")) and any("interrupted write" in line for line in caplog.messages)
     assert D.verify(out).ok

@@ -80,9 +80,9 @@ def test_batch_on_a_local_ray_cluster_matches_the_in_process_batch(tmp_path):
     _make(src, "a", 1)
     _make(src, "b", 2)
     opts = FitOptions(iters=[3, 3], levels=1, model="scene", uncertainty=False, poor_fit_rmse=0)
-    local = run_batch(src, tmp_path / "local", opts, log=lambda m: None)
+    local = run_batch(src, tmp_path / "local", opts)
     try:
-        remote = run_batch(src, tmp_path / "ray", opts, ray_address="local", log=lambda m: None)
+        remote = run_batch(src, tmp_path / "ray", opts, ray_address="local")
     finally:
         ray.shutdown()
     assert [r["status"] for r in remote] == [r["status"] for r in local] and all(not r["error"] for r in remote)

@@ -22,3 +22,36 @@ def test_cli_help_is_complete():
     for sub in ("render", "sky", "model", "fit", "generate"):
         proc = subprocess.run([sys.executable, "-m", "cloudfit.cli", sub, "--help"], capture_output=True, text=True)
         assert proc.returncode == 0 and "usage: cloudfit " + sub in proc.stdout
+
+
+def test_cli_parser_builds_without_torch_and_fails_loudly():
+    """The parser (and so ``cloudfit --help``) loads neither torch nor jax; an ImportError while
+    building it is no longer swallowed (a fit parser without its arguments passed the old help check)."""
+    code = (
+        "import sys, cloudfit.cli\n"
+        "p = cloudfit.cli.build_parser()\n"
+        "heavy = [k for k in ('torch', 'jax', 'optimistix') if k in sys.modules]\n"
+        "fit_help = p._subparsers._group_actions[0].choices['fit'].format_help()\n"
+        "gen_help = p._subparsers._group_actions[0].choices['generate'].format_help()\n"
+        "print(heavy, '--solver' in fit_help, '--set' in gen_help)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[] True True"
+
+
+def test_library_does_not_switch_the_matplotlib_backend(tmp_path):
+    """The convergence plot draws on its own Figure: the caller's pyplot backend stays what it was."""
+    code = (
+        "import matplotlib\n"
+        "matplotlib.use('svg')\n"
+        "from cloudfit.fit.report import convergence_plot\n"
+        f"convergence_plot({str(tmp_path / 'c.png')!r}, [dict(iteration=i, time_s=0.1 * i, loss=1.0 / (i + 1), "
+        "stage=i // 3) for i in range(6)])\n"
+        "import matplotlib.pyplot as plt\n"
+        "print(matplotlib.get_backend(), len(plt.get_fignums()))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "svg 0"
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,9 +20,12 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 from pathlib import Path
 
 from cloudfit.errors import CloudfitInputError
+
+_log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
 SUMMARY_FIELDS = ("name", "target", "status", "exit_code", "message", "time_s", "balls", "image_rel_rmse",
@@ -126,7 +129,7 @@ def fit_target(item: dict, options_dict: dict, outroot: str, threads: int | None
     return _row(item, _done(outdir))
 
 
-def run_batch(source, outroot, options, workers: int = 1, ray_address: str | None = None, log=print) -> list[dict]:
+def run_batch(source, outroot, options, workers: int = 1, ray_address: str | None = None) -> list[dict]:
     """Fit every target of ``source`` (folder or list file); returns the summary rows."""
     from cloudfit.imageio import atomic_path
 
@@ -157,11 +160,11 @@ def run_batch(source, outroot, options, workers: int = 1, ray_address: str | Non
             futs = [ex.submit(fit_target, it, od, str(outroot), 1) for it in items]
             for it, f in zip(items, futs):
                 rows.append(f.result())
-                log(f"[cloudfit] {it['name']}: {rows[-1]['status']}")
+                _log.info(f"{it['name']}: {rows[-1]['status']}")
     else:
         for it in items:
             rows.append(fit_target(it, od, str(outroot)))
-            log(f"[cloudfit] {it['name']}: {rows[-1]['status']}" + (f" ({rows[-1]['error']})" if rows[-1]["error"] else ""))
+            _log.info(f"{it['name']}: {rows[-1]['status']}" + (f" ({rows[-1]['error']})" if rows[-1]["error"] else ""))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
     w.writeheader()

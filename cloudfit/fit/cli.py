@@ -11,7 +11,11 @@ import sys
 import time
 from pathlib import Path
 
+import logging
+
 from cloudfit.errors import CloudfitInputError
+
+_log = logging.getLogger(__name__)
 
 
 def add_fit_arguments(p: argparse.ArgumentParser) -> None:
@@ -93,8 +97,7 @@ def fit_command(args) -> int:
                                      got=args.target or args.scene or args.mask)
         if args.workers < 1:
             raise CloudfitInputError("invalid value", key="--workers", expected=">= 1", got=args.workers)
-        rows = run_batch(args.batch, out, opts, workers=args.workers, ray_address=args.ray,
-                         log=lambda m: print(m, file=sys.stderr))
+        rows = run_batch(args.batch, out, opts, workers=args.workers, ray_address=args.ray)
         ok = sum(r["exit_code"] == 0 for r in rows)
         print(f"batch: {ok}/{len(rows)} fits succeeded; summary in {out}/summary.csv; total {time.perf_counter() - t0:.1f} s")
         return 0 if ok == len(rows) else 3
@@ -102,8 +105,8 @@ def fit_command(args) -> int:
         if args.scene or args.mask:
             raise CloudfitInputError("--scene/--mask need a TARGET", key="TARGET", expected="a target image", got=None)
         seed = 3 if args.seed is None else args.seed
-        print(f"[cloudfit] no TARGET: fitting the built-in synthetic target (random 7-ball cloud, seed {seed}, "
-              f"64x64, water-cloud optics, full model, known camera and sun)", file=sys.stderr)
+        _log.info(f"no TARGET: fitting the built-in synthetic target (random 7-ball cloud, seed {seed}, "
+              f"64x64, water-cloud optics, full model, known camera and sun)")
         target = builtin_target(seed)
     else:
         from cloudfit.fit.views import load_views

@@ -119,7 +119,9 @@ def initial_sun_from_image(image: np.ndarray, mask: np.ndarray, camera) -> tuple
     """Heuristic sun (elevation, azimuth) in degrees for a photo: the sun is taken to be behind the
     camera's side that the cloud's brightness-weighted centroid leans to (bright side faces the sun),
     at 40 deg elevation."""
-    lum = 0.2126 * image[..., 0] + 0.7152 * image[..., 1] + 0.0722 * image[..., 2]
+    from forward.colour import luminance
+
+    lum = luminance(image)
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         return 40.0, 0.0

@@ -203,20 +203,16 @@ class FitOptions:
         """``key=value`` strings (value in TOML syntax; bare words are strings)."""
         if not items:
             return self
+        from cloudfit.config import parse_set
+
         data = {}
         for text in items:
-            if "=" not in text:
-                raise CloudfitInputError("bad --set", key="--set", expected="key=value", got=text)
-            k, v = text.split("=", 1)
-            k = k.strip()
-            if k.startswith("fit."):
-                k = k[4:]
-            try:
-                parsed = tomllib.loads(f"v = {v}")["v"]
-            except tomllib.TOMLDecodeError:
-                parsed = v.strip()
-            if "." in k:  # loss.l2=1
-                head, sub = k.split(".", 1)
+            parts, parsed = parse_set(text, dotted=False)
+            if parts[0] == "fit" and len(parts) > 1:
+                parts = parts[1:]
+            k = ".".join(parts)
+            if len(parts) > 1:  # loss.l2=1
+                head, sub = parts[0], ".".join(parts[1:])
                 data.setdefault(head, dict(getattr(self, head) if isinstance(getattr(self, head, None), dict) else {}))
                 data[head][sub] = parsed
             else:

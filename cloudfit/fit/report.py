@@ -100,12 +100,12 @@ def side_by_side(path, target_img, fit_img, weight=None, labels=("target", "fit"
 
 
 def convergence_plot(path, history: list, title: str = "") -> Path:
-    import matplotlib
+    # an object-oriented Figure with its own Agg canvas: the caller's pyplot backend (Jupyter's
+    # inline one, say) is neither switched nor given a figure to show
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig = Figure(figsize=(9, 3.2))
+    axes = fig.subplots(1, 2)
     if history:
         it = [h["iteration"] for h in history]
         t = [h["time_s"] for h in history]
@@ -126,7 +126,6 @@ def convergence_plot(path, history: list, title: str = "") -> Path:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
     return Path(path)
 
 

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from forward.colour import luminance
+
 from cloudfit.errors import CloudfitInputError
 
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg")
@@ -68,10 +70,6 @@ class Target:
     @property
     def has_cloud(self) -> bool:
         return int(self.cloud.sum()) >= max(4, int(1e-3 * self.cloud.size))
-
-
-def luminance(img: np.ndarray) -> np.ndarray:
-    return 0.2126 * img[..., 0] + 0.7152 * img[..., 1] + 0.0722 * img[..., 2]
 
 
 def area_downsample(img: np.ndarray, max_size: int) -> tuple[np.ndarray, int]:

@@ -1,0 +1,639 @@
+"""The fitting loop: ``fit`` and the model / state builders it uses (see ``cloudfit.fit``)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cloudfit.fit.options import FitOptions
+from cloudfit.fit.result import FitResult, FitStatus
+from cloudfit.fit.targets import Target
+from cloudfit.fit.uncertainty import uncertainties
+
+__all__ = ["fit", "build_model", "initial_state", "structure_round", "level_resolution", "photo_camera",
+           "fit_render_settings", "final_render_settings"]
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+# ---------------------------------------------------------------------------------------------
+# model and initial state
+# ---------------------------------------------------------------------------------------------
+
+def photo_camera(target: Target, options: FitOptions):
+    from forward.camera import PinholeCamera
+
+    p = math.radians(options.photo_pitch_deg)
+    D = options.photo_distance_km
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    return PinholeCamera(t([0.0, 0.0, 0.0]), t([0.0, D * math.cos(p), D * math.sin(p)]), t([0.0, 0.0, 1.0]),
+                         options.photo_fov_deg, target.width, target.height)
+
+
+def fit_render_settings(settings, options: FitOptions, sky):
+    """The render settings of the fit's model: ``options.model`` applied to the scene's settings
+    (full: orders >= 2 by ``ms_method`` and ``sky_elements`` sky elements, none where the sky is
+    black; single: first order only; scene: unchanged)."""
+    from dataclasses import replace
+
+    from forward.lights import ConstantSky
+
+    if options.model == "scene":
+        return settings
+    if options.model == "single":
+        return replace(settings, multiple_scattering="none", sky_elements=0)
+    black = isinstance(sky, ConstantSky) and float(sky.radiance.abs().max()) == 0.0 and (
+        sky.ground_radiance is None or float(sky.ground_radiance.abs().max()) == 0.0)
+    return replace(settings, multiple_scattering=options.ms_method, sky_elements=0 if black else options.sky_elements,
+                   ordinates_n=options.ordinates_n)
+
+
+def final_render_settings(settings, options: FitOptions):
+    """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full)."""
+    if options.model != "full" or options.final_ms_method == "same":
+        return settings
+    return dataclasses.replace(settings, multiple_scattering=options.final_ms_method)
+
+
+def build_model(target: Target, options: FitOptions):
+    """(SceneModel, base CloudState, free groups) for a target."""
+    from cloudfit.fit.init import initial_sun_from_image
+    from cloudfit.fit.losses import image_pyramid
+    from cloudfit.fit.params import CloudState, SceneModel
+    from forward.lights import ConstantSky, angles_from_direction
+    from forward.render import RenderSettings
+
+    dtype = _dtype(options.dtype)
+    free = options.free_groups(target.kind)
+    if "albedo" in free and not options.albedo_init > options.albedo_min:
+        from cloudfit.errors import CloudfitInputError
+
+        raise CloudfitInputError("the initial albedo must lie above albedo_min when the albedo is fitted",
+                                 key="fit.albedo_init", expected=f"> {options.albedo_min}", got=options.albedo_init,
+                                 fix="raise albedo_init or lower albedo_min")
+    t = lambda v: torch.as_tensor(float(v), dtype=torch.float64)  # noqa: E731
+    if target.scene_cfg is not None:
+        from cloudfit.scene import build_scene
+
+        cfg = target.scene_cfg
+        st = build_scene(cfg, device="cpu", dtype=torch.float64)
+        camera = st.camera
+        if (camera.width, camera.height) != (target.width, target.height):
+            from cloudfit.fit.params import scaled_camera
+
+            camera = scaled_camera(camera, target.width, target.height)
+        settings = fit_render_settings(st.settings, options, st.sky)
+        sky = st.sky
+        sun_irr = st.sun.irradiance
+        sun_dir = st.sun.direction.double()
+        phase, rf = cfg.medium.phase, cfg.medium.rayleigh_fraction
+        extinction = cfg.medium.extinction_scale
+        resolution = options.grid_resolution or cfg.density.resolution
+        margin = cfg.density.margin_voxels
+        el, az = angles_from_direction(sun_dir)
+    else:
+        camera = photo_camera(target, options)
+        sky_med = np.median(target.background.reshape(-1, 3), 0) if target.background is not None else [0.05, 0.08, 0.15]
+        sky = ConstantSky(torch.tensor(np.asarray(sky_med, dtype=np.float64)))
+        settings = fit_render_settings(RenderSettings(), options if options.model != "scene" else
+                                       dataclasses.replace(options, model="full"), sky)
+        sun_irr = torch.ones(3, dtype=torch.float64)
+        sun_dir = None
+        phase, rf = "cornette_shanks", 0.05
+        extinction = options.photo_extinction
+        resolution = options.grid_resolution or 64
+        margin = 1.0
+        el, az = initial_sun_from_image(target.image, target.cloud, camera)
+    background = "image" if (target.kind == "photo" and target.background is not None) else "scene"
+    bgs = []
+    if background == "image":
+        bgs = image_pyramid(torch.as_tensor(target.background, dtype=dtype), options.levels)
+    model = SceneModel(camera=camera, settings=settings, sky=sky, sun_irradiance=sun_irr, sun_direction=sun_dir,
+                       phase_model=phase, rayleigh_fraction=float(rf), resolution=int(resolution),
+                       margin_voxels=float(margin), background=background, background_images=bgs,
+                       sun_free="sun" in free, dtype=dtype)
+    z = torch.zeros(0, dtype=torch.float64)
+    base = CloudState(torch.zeros(0, 3, dtype=torch.float64), z, z, t(options.initial_g()), t(options.albedo_init),
+                      t(extinction), t(el), t(az), t(0.0), torch.zeros(2, dtype=torch.float64), t(1.0))
+    return model, base, free
+
+
+def initial_state(target: Target, model, base, options: FitOptions):
+    """Initial balls (from the cloud mask) and, when exposure is free, the exposure that best matches
+    the cloud pixels' brightness. Returns (state, discs, info)."""
+    from cloudfit.fit.init import camera_depth, initial_balls
+
+    depth = options.depth_km or (camera_depth(model.camera) if target.kind == "render" or target.scene_cfg is not None
+                                 else options.photo_distance_km)
+    c, r, d, discs = initial_balls(target.cloud, model.camera, depth, float(base.extinction_scale), target.alpha,
+                                   options.max_balls, options.init_coverage, options.min_radius_px)
+    state = base.with_balls(c, r, d)
+    info = dict(depth_km=depth, initial_balls=len(discs))
+    return state, discs, info
+
+
+def level_resolution(full_res: int, level: int) -> int:
+    """Voxels along the longest axis at pyramid level ``level``: the full grid at levels 0 and 1
+    (so the half-size stage already sees the final discretisation of the balls), halved per level
+    beyond, at least 24."""
+    return max(min(24, full_res), int(round(full_res / 2 ** max(level - 1, 0))))
+
+
+def _exposure_init(state, model, target, levels_data, free):
+    """Least-squares gain of the cloud light on the cloud pixels (coarsest level), as stops."""
+    if "exposure" not in free or state.num_balls == 0 or target.exposure_known:
+        return state
+    from dataclasses import replace
+
+    data = levels_data[-1]
+    with torch.no_grad():
+        img, alpha, out = model.render(state, data.width, data.height, data.level,
+                                       level_resolution(model.resolution, data.level))
+        if out is None:
+            return state
+        m = (data.cloud & (data.weight > 0))[..., None].to(img.dtype)
+        if model.background == "image":
+            cloud = (out.radiance - out.components["background"])
+            bg = model._background(data.level, data.height, data.width, None)
+            rhs = data.image.to(img.dtype) - out.transmittance[..., None] * bg
+        else:
+            cloud = out.radiance
+            rhs = data.image.to(img.dtype)
+        num = (m * cloud * rhs).sum()
+        den = (m * cloud * cloud).sum()
+        if float(den) <= 0 or float(num) <= 0:
+            return state
+        gain = float(num / den)
+    return replace(state, exposure_stops=torch.tensor(math.log2(gain), dtype=torch.float64))
+
+
+# ---------------------------------------------------------------------------------------------
+# grow / prune
+# ---------------------------------------------------------------------------------------------
+
+def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
+                    stage: int, views: list | None = None):
+    """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
+    quarter of the balls per round, the least useful first, never the last ball), then grow up to
+    ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
+    below 0.5, or below half the target's alpha where it is known) and on the high-residual cloud
+    pixels (3x3-mean |luminance error| > ``grow_residual`` x the median cloud luminance), by the same
+    disc packing as the initialisation, at the median depth of the existing balls; a grown ball
+    must then earn its place at the next prune test. Several views (``views``: [(model, data,
+    target)], view 0 first): the prune test uses every view's loss (``objective_factory``), and
+    balls grow on the worst-fitted view's pixels first (largest loss), then on the next
+    view's, until ``grow_max``."""
+
+    def loss_of(s):
+        obj = objective_factory(s)
+        return obj.image_only_loss(obj.params.pack(s))
+
+    base_loss = loss_of(state)
+    B = state.num_balls
+    if options.prune and B > 1:
+        incs = []
+        for b in range(B):
+            keep = [i for i in range(B) if i != b]
+            s = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            incs.append((loss_of(s) - base_loss) / max(base_loss, 1e-30))
+        order = np.argsort(incs)
+        log.append(dict(stage=stage, action="prune-test", balls=B,
+                        smallest_increases=[round(float(incs[int(b)]), 6) for b in order[:6]]))
+        drop = [int(b) for b in order[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
+        if drop:
+            keep = [i for i in range(B) if i not in drop]
+            state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            log.append(dict(stage=stage, action="prune", balls=sorted(drop), loss_increase=[float(incs[b]) for b in sorted(drop)],
+                            criterion=f"relative loss increase < {options.prune_tol}", now=state.num_balls))
+    budget = options.grow_max
+    views = views or [(model, data, target)]
+    order = list(range(len(views)))
+    if len(views) > 1 and options.grow:  # the worst-fitted view grows first
+        from cloudfit.fit.views import objective_views
+
+        obj = objective_factory(state)
+        u0 = obj.params.pack(state)
+        view_loss = [v.image_only_loss(u0) for v in objective_views(obj)]
+        order = sorted(order, key=lambda i: -view_loss[i])
+    for vi in order:
+        v_model, v_data, v_target = views[vi]
+        if not (options.grow and budget > 0 and state.num_balls < options.max_balls):
+            break
+        n_new = min(budget, options.max_balls - state.num_balls)
+        state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options)
+        budget -= len(discs)
+        if discs:
+            log.append(dict(stage=stage, action="grow", added=len(discs), view=vi,
+                            discs_px=[[round(v, 2) for v in x] for x in discs],
+                            criterion=f"disc radius >= {options.grow_min_px} px in the under-covered or "
+                                      f"high-residual (> {options.grow_residual:g} x median cloud luminance) pixels",
+                            now=state.num_balls))
+    return state
+
+
+def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions):
+    """Up to ``n_new`` balls on one view's under-covered or high-residual cloud pixels (see
+    ``structure_round``), at the median depth of the existing balls along that view. Returns
+    (state, discs)."""
+    from cloudfit.fit.init import balls_from_discs, pack_discs
+
+    with torch.no_grad():
+        img, alpha, _ = model.render(state, data.width, data.height, data.level,
+                                     level_resolution(model.resolution, data.level))
+    a = alpha.double().numpy()
+    cloud = data.cloud.numpy()
+    if target.alpha is not None and data.level == 0:
+        under = cloud & (a < 0.5 * target.alpha)
+    else:
+        under = cloud & (a < 0.5)
+    if options.grow_residual > 0:
+        from scipy import ndimage
+
+        from cloudfit.fit.targets import luminance
+
+        lt = luminance(data.image.double().numpy())
+        lf = luminance(img.double().numpy())
+        err = ndimage.uniform_filter(np.abs(lf - lt), 3)
+        ref = max(float(np.median(lt[cloud])) if cloud.any() else float(lt.mean()), 1e-12)
+        under = under | (cloud & (err > options.grow_residual * ref))
+    discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
+    if not discs:
+        return state, discs
+    cam = model.camera_for(data.width, data.height)
+    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    fwd = cam.basis()[2]
+    depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
+    depth = float(depths.median())
+    talpha = None
+    if target.alpha is not None:
+        f = target.width // data.width
+        talpha = target.alpha[::f, ::f][: data.height, : data.width]
+    c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
+    state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
+                             torch.cat([state.densities, d]))
+    return state, discs
+
+
+# ---------------------------------------------------------------------------------------------
+# the fit loop
+# ---------------------------------------------------------------------------------------------
+
+def _make_solver(name, objective, u0, options, n_iters):
+    if name in ("adam", "lbfgs"):
+        from cloudfit.fit.torch_solvers import make_torch_solver
+
+        return make_torch_solver(name, objective, u0, options, n_iters)
+    from cloudfit.fit.torch_solvers import make_torch_solver
+
+    try:
+        from cloudfit.fit.jax_bridge import BridgeAdjointError
+        from cloudfit.fit.jax_solvers import make_jax_solver
+    except ImportError as exc:  # pragma: no cover - jax / optimistix not installed
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.message = f"optimistix unavailable ({exc}); used torch L-BFGS instead of {name}"
+        return solver
+    try:
+        return make_jax_solver(name, objective, u0, options, n_iters)
+    except BridgeAdjointError as exc:
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.fallback = f"{name} -> lbfgs: {exc}"
+        solver.message = f"used torch L-BFGS instead of {name}: {exc}"
+        return solver
+
+
+class _Progress:
+    def __init__(self, total, enabled):
+        from cloudfit.logs import progress_bar
+
+        self.bar = progress_bar(total, "fit", "it", enabled=enabled)
+
+    def update(self, n, **post):
+        self.bar.update(n)
+        self.bar.set_postfix(post, refresh=False)
+
+    def skip_to(self, n):
+        if n > self.bar.n:
+            self.bar.update(n - self.bar.n)
+
+    def close(self):
+        self.bar.close()
+
+
+def fit(target: Target | list, options: FitOptions | None = None, outdir: str | Path | None = None, resume: bool = False,
+        progress: bool = True, stop_after: int | None = None, write_outputs: bool = True) -> FitResult:
+    """Fit the target (or a list of targets: several views of one cloud, ``cloudfit.fit.views``);
+    see the module docstring. ``stop_after`` (tests) simulates a kill after that many iterations
+    (after the checkpoint is written). With ``outdir``, checkpoints go there and, with
+    ``write_outputs``, the report files at the end. Balls start from view 0's cloud mask; grow and
+    prune look at view 0 and test removals on every view's loss."""
+    from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
+    from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
+    from cloudfit.fit.params import CloudState, FitParameters
+    from cloudfit.fit.priors import Prior, build_priors, stage_prior_weight
+    from cloudfit.fit.views import MultiViewObjective
+
+    targets = list(target) if isinstance(target, (list, tuple)) else [target]
+    if not targets:
+        raise ValueError("fit needs a target")
+    target = targets[0]
+    options = options or FitOptions()
+    torch.manual_seed(options.seed)
+    t0 = time.perf_counter()
+    outdir = Path(outdir) if outdir is not None else None
+    ckpt_path = outdir / CHECKPOINT_NAME if outdir is not None else None
+    fp = fingerprint(target.image, options.to_dict(), dict(kind=target.kind, path=str(target.path)))
+    if len(targets) > 1:
+        fp = fingerprint(np.concatenate([t.image.reshape(-1) for t in targets]), options.to_dict(),
+                         dict(kind=target.kind, paths=[str(t.path) for t in targets]))
+
+    if not target.has_cloud:
+        res = FitResult(FitStatus.no_cloud, f"{FitStatus.no_cloud.message} ({int(target.cloud.sum())} cloud pixels "
+                        f"in {target.width}x{target.height}; mask: {target.info.get('mask', {}).get('method', '?')})",
+                        options.solver, info=dict(target=target.info))
+        if outdir is not None and write_outputs:
+            from cloudfit.fit.report import write_report
+
+            write_report(res, target, options, outdir, None)
+        return res
+
+    model, base, free = build_model(target, options)
+    models = [model] + [build_model(t, options)[0] for t in targets[1:]]
+    levels_views = [build_levels(t.image, t.weight, t.cloud, options.levels, model.dtype, options.loss_mask)
+                    for t in targets]
+    levels_data = levels_views[0]
+    n_stages = options.levels + 1
+    full_res = model.resolution
+    coarse_settings = model.settings
+    final_settings = final_render_settings(coarse_settings, options)
+
+    def stage_level(s):
+        return options.levels - s
+
+    def stage_resolution(s):
+        return level_resolution(full_res, stage_level(s))
+
+    def objective_for(state, params, stage, u_prior=None, prior_weight=0.0):
+        views = [Objective(m, params, state, lv[stage_level(stage)], options.loss, stage_resolution(stage),
+                           options.reg_weight if i == 0 else 0.0, u_prior if i == 0 else None, options.log_eps,
+                           priors=priors if i == 0 else None, prior_weight=prior_weight if i == 0 else 0.0)
+                 for i, (m, lv) in enumerate(zip(models, levels_views))]
+        return views[0] if len(views) == 1 else MultiViewObjective(views)
+
+    def set_settings(settings):
+        for m in models:
+            m.settings = settings
+
+    def stage_free(stage):
+        """The free groups of a stage: g and albedo only at full size unless optics_in_coarse_stages."""
+        if options.optics_in_coarse_stages or stage == n_stages - 1:
+            return free
+        held = tuple(g for g in free if g not in ("g", "albedo"))
+        return held or free
+
+    elevation_min = 0.5 if (options.priors and options.sun_above_horizon and "sun" in free) else -89.5
+    param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
+    priors: list = []
+
+    history: list = []
+    structure: list = []
+    elapsed_before = 0.0
+    start_stage, start_iter = 0, 0
+    ck = None
+    if outdir is not None and outdir.is_dir():  # temporary checkpoints of a fit killed mid-write are ours
+        for stale in outdir.glob(f".{CHECKPOINT_NAME}.*"):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+    info: dict = dict(target=target.info, free=list(free))
+    if resume and ckpt_path is not None and ckpt_path.is_file():
+        ck = load_checkpoint(ckpt_path, fp)
+        state = CloudState.from_json(ck["state"])
+        history, structure = ck["history"], ck["structure"]
+        elapsed_before = ck["elapsed"]
+        start_stage, start_iter = ck["stage"], ck["iteration"]
+        info.update(ck["info"])
+        priors = [Prior(**p) for p in info.get("priors", [])]
+        info["resumed_from"] = dict(stage=start_stage, iteration=start_iter, elapsed_s=elapsed_before)
+    else:
+        state, discs, init_info = initial_state(target, model, base, options)
+        state = _exposure_init(state, model, target, levels_data, free)
+        if elevation_min > -89.5:  # the sun above the horizon: start inside the bound
+            state = dataclasses.replace(state, sun_elevation_deg=state.sun_elevation_deg.clamp(1.0, 89.0))
+        priors = build_priors(options, free, state, target.kind)
+        init_info["priors"] = [p.to_json() for p in priors]
+        info.update(init_info)
+        structure.append(dict(stage=-1, action="init", balls=state.num_balls,
+                              criterion=f"disc packing of the cloud mask's distance transform to {options.init_coverage:.0%} coverage"))
+        if state.num_balls == 0:
+            res = FitResult(FitStatus.no_cloud, FitStatus.no_cloud.message + " (no disc of the minimum radius fits)",
+                            options.solver, info=info)
+            return res
+
+    total_iters = sum(options.iters)
+    bar = _Progress(total_iters, progress)
+    bar.skip_to(len(history))
+    status = FitStatus.max_iterations
+    message = ""
+    solver_message = ""
+    global_it = len(history)
+    total_evals = int(ck.get("evaluations", 0)) if ck is not None else 0
+    last_objective = None
+    last_u = None
+    params = None
+    stop = False
+    time_limit = options.time_limit_s or None  # 0 = no limit
+
+    def elapsed():
+        return elapsed_before + time.perf_counter() - t0
+
+    def checkpoint(stage, it, st, params_, solver_, u_prior_, stage_loss0_, prior_weight_=0.0):
+        if ckpt_path is None:
+            return
+        save_checkpoint(ckpt_path, dict(
+            fingerprint=fp, stage=stage, iteration=it, state=st.to_json(),
+            params=None if params_ is None else params_.to_json(),
+            solver=None if solver_ is None else solver_.state_dict(),
+            u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_, prior_weight=prior_weight_,
+            history=history, structure=structure, elapsed=elapsed(), info=info, evaluations=total_evals))
+
+    try:
+        for stage in range(start_stage, n_stages):
+            set_settings(final_settings if stage == n_stages - 1 else coarse_settings)
+            level = stage_level(stage)
+            n_iters = options.iters[stage]
+            resuming_here = ck is not None and stage == start_stage and ck.get("solver") is not None
+            if resuming_here:
+                params = FitParameters.from_json(ck["params"])
+                u_prior = ck["u_prior"]
+                stage_loss0 = ck["stage_loss0"]
+                prior_weight = float(ck.get("prior_weight", 0.0))
+                objective = objective_for(state, params, stage, u_prior, prior_weight)
+            else:
+                params = FitParameters.for_state(stage_free(stage), state, **param_kw)
+                u_prior = params.pack(state)
+                stage_loss0 = None
+                objective = objective_for(state, params, stage, u_prior)
+                prior_weight = 0.0
+                if priors:  # the image residuals' own noise weighs the priors (cloudfit.fit.priors)
+                    est = stage_prior_weight(objective, u_prior, options.noise_block_px)
+                    prior_weight = est["variance"]
+                    objective.with_prior_weight(prior_weight)
+                    info.setdefault("prior_weights", []).append(dict(stage=stage, weight=prior_weight,
+                                                                     inflation=est["inflation"]))
+            name = options.stage_solver(stage == n_stages - 1)
+            solver = _make_solver(name, objective, u_prior, options, n_iters)
+            it0 = 0
+            if resuming_here:
+                solver.load_state_dict(ck["solver"])
+                it0 = start_iter
+            last_objective = (objective, stage, solver)
+            last_now = elapsed()
+            converged = False
+            for it in range(it0, n_iters):
+                loss, conv = solver.step()
+                global_it += 1
+                now = elapsed()
+                if not math.isfinite(loss):
+                    status = FitStatus.nan
+                    message = f"{status.message} (stage {stage}, level {level}, iteration {it + 1})"
+                    if solver.message.startswith("solver error"):
+                        status = FitStatus.solver_error
+                        message = f"{status.message}: {solver.message}"
+                    stop = True
+                    solver.u = solver.last_finite_u
+                    break
+                if stage_loss0 is None:
+                    stage_loss0 = loss
+                history.append(dict(iteration=global_it, time_s=now, loss=loss, stage=stage, level=level,
+                                    balls=state.num_balls, evaluations=objective.evaluations))
+                bar.update(1, loss=f"{loss:.3e}", stage=stage, balls=state.num_balls)
+                if loss > options.divergence_factor * stage_loss0:
+                    status = FitStatus.diverged
+                    message = f"{status.message} (loss {loss:.3g} > {options.divergence_factor:g} x {stage_loss0:.3g}, stage {stage}, iteration {it + 1})"
+                    solver.u = solver.last_finite_u
+                    stop = True
+                    break
+                if conv:
+                    converged = True
+                    solver_message = solver.message
+                    break
+                step_dt = now - last_now
+                last_now = now
+                # stop when the limit is passed, or would be passed by one more iteration like this one
+                if time_limit is not None and (now > time_limit or now + step_dt > time_limit):
+                    status = FitStatus.time_limit
+                    message = (f"{status.message} ({now:.1f} s elapsed, limit {time_limit:g} s would be passed by the "
+                               f"next iteration; stage {stage}, iteration {it + 1})")
+                    stop = True
+                    break
+                if options.checkpoint_every and (it + 1) % options.checkpoint_every == 0 and it + 1 < n_iters:
+                    checkpoint(stage, it + 1, state, params, solver, u_prior, stage_loss0, prior_weight)
+                    if stop_after is not None and global_it >= stop_after:
+                        bar.close()
+                        return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
+                                         options.solver, history=history, info=info)
+            solver_message = solver.message
+            if getattr(solver, "fallback", None):
+                info.setdefault("solver_fallbacks", []).append(dict(stage=stage, reason=solver.fallback))
+                solver_message = f"{solver.fallback.split(':')[0]} (forward mode unavailable, see info); {solver.message}"
+            total_evals += objective.evaluations
+            u_final = solver.u.detach().clone()
+            state = params.unpack(u_final, state).detach()
+            last_u = u_final
+            if stop:
+                break
+            if converged and stage == n_stages - 1:
+                status = FitStatus.converged
+            if stage < n_stages - 1:
+                if options.prune or options.grow:
+                    state = structure_round(state, model, levels_data[level],
+                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, **param_kw), st),
+                                            options, target, structure, stage,
+                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets)])
+                checkpoint(stage + 1, 0, state, None, None, None, None)
+                if stop_after is not None and global_it >= stop_after:
+                    bar.close()
+                    return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
+                                     options.solver, history=history, info=info)
+    finally:
+        bar.close()
+
+    if status == FitStatus.max_iterations and converged:
+        status = FitStatus.converged
+    if not message:
+        message = status.message
+
+    # final evaluation at full size and full grid
+    set_settings(final_settings)
+    if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
+        final_obj = last_objective[0]
+        final_params, u_star = final_obj.params, last_u
+    else:
+        final_params = FitParameters.for_state(free, state, **param_kw)
+        final_obj = objective_for(state, final_params, n_stages - 1, None,
+                                  float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
+        u_star = final_params.pack(state)
+    from cloudfit.fit.views import objective_views
+
+    view_images, view_metrics, final_loss = [], [], 0.0
+    with torch.no_grad():
+        for vt, vobj in zip(targets, objective_views(final_obj)):
+            img, alpha = vobj.image(u_star)
+            final_loss += float(vobj.loss_fn.total(img))
+            vi, va = img.double().numpy(), alpha.double().numpy()
+            valid = vt.weight > 0
+            view_images.append((vi, va))
+            view_metrics.append(dict(
+                image_rel_rmse=relative_rmse(vi, vt.image, valid),
+                cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
+                ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
+    fit_img, fit_alpha = view_images[0]
+    valid = target.weight > 0
+    metrics = dict(view_metrics[0])
+    if len(targets) > 1:  # over all views: the worst view's errors, and every view's
+        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
+                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
+                       ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics)]
+    if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
+            and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
+        message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"
+                   f"{' (worst view)' if len(targets) > 1 else ''} > "
+                   f"poor_fit_rmse {options.poor_fit_rmse:.0%} on {int((target.cloud & valid).sum())} cloud pixels; "
+                   f"the fit itself ended as: {message})")
+        status = FitStatus.poor_fit
+    unc = {}
+    if options.uncertainty and math.isfinite(final_loss):
+        try:
+            unc = uncertainties(final_obj, u_star, options.uncertainty_params, options.noise_block_px)
+        except Exception as exc:  # report, never crash at the end of a fit
+            unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
+    if target.truth is not None:
+        metrics["g_error"] = float(state.g) - target.truth["g"]
+        metrics["albedo_error"] = float(state.albedo) - target.truth["albedo"]
+        metrics["true_balls"] = target.truth["n_balls"]
+    info["timings"] = dict(fit_s=elapsed())
+    solver_names = options.solver if options.stage_solver(True) == options.solver else \
+        f"{options.solver}+{options.stage_solver(True)}"
+    res = FitResult(status, message, solver_names, loss=final_loss, time_s=elapsed(), iterations=len(history),
+                    evaluations=total_evals, state=state, params=final_params, history=history,
+                    structure=structure, uncertainty=unc, metrics=metrics, solver_message=solver_message,
+                    fit_image=fit_img, fit_alpha=fit_alpha, info=info, view_images=view_images)
+    if outdir is not None and write_outputs:
+        from cloudfit.fit.report import write_report
+
+        res.info["outputs"] = str(outdir)
+        write_report(res, target, options, outdir, model, views=list(zip(targets, models)))
+    if ckpt_path is not None:
+        from cloudfit.fit.checkpoint import remove_checkpoint
+
+        remove_checkpoint(ckpt_path)  # the fit is complete: a later --resume starts afresh
+    return res
