@@ -12,7 +12,10 @@ Formats (lengths in km, density dimensionless):
   byte); int32 encoding 1 (float32); int32 xres, yres, zres; int32 channels; 6 float32 bounding box
   xmin, ymin, zmin, xmax, ymax, zmax; then float32 data with x fastest,
   ``data[((z * yres + y) * xres + x) * channels + c]`` (48-byte header);
-* OpenVDB ``.vdb``: only through the official ``openvdb``/``pyopenvdb`` binding, when installed.
+* netCDF ``.nc`` (read and write, CF-1.8, coordinates x, y, z at voxel centres): through
+  ``cloudfit.xarray_io`` (needs the ``netcdf`` extra: xarray, h5netcdf);
+* OpenVDB ``.vdb`` (experimental, never run: no binding installs here): only through the official
+  ``openvdb``/``pyopenvdb`` binding, when installed.
 
 Every write goes to a temporary file in the target directory and is moved into place with
 ``os.replace``, so a reader never sees a half-written file. Bad files raise ``GridFormatError`` (a
@@ -27,7 +30,6 @@ import math
 import os
 import pathlib
 import struct
-import tempfile
 import tomllib
 from typing import Any, Callable, NamedTuple
 
@@ -117,26 +119,14 @@ def check_output_path(path: str | os.PathLike, what: str = "output", create_pare
 
 
 def _atomic_write(path: str | os.PathLike, what: str, write: Callable[[io.BufferedWriter], None]) -> pathlib.Path:
+    from cloudfit.fsutil import atomic_path
+
     p = check_output_path(path, what)
     try:
-        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    except OSError as e:
-        raise GridWriteError(f"{p}: cannot write the {what} ({e.strerror or e}); choose a writable directory") from e
-    try:
-        with os.fdopen(fd, "wb") as f:
+        with atomic_path(p, fsync=True, suffix=".tmp") as tmp, open(tmp, "wb") as f:
             write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        from cloudfit.fsutil import publish_mode
-
-        publish_mode(tmp)
-        os.replace(tmp, p)
     except OSError as e:
-        _remove_quietly(tmp)
         raise GridWriteError(f"{p}: cannot write the {what} ({e.strerror or e}); choose a writable path") from e
-    except BaseException:
-        _remove_quietly(tmp)
-        raise
     return p
 
 
@@ -336,13 +326,18 @@ def _grid_args(values: Any, lower: Any, upper: Any) -> tuple[Any, Any, Any]:
 
 def save_density_grid(path: str | os.PathLike, values: Any, lower: Any = None, upper: Any = None) -> pathlib.Path:
     """Write a grid: ``.npz`` (density, lower, upper; dtype kept, exact round trip), ``.npy`` (values
-    only: pass the bounds again when loading) or ``.vol`` (Mitsuba, float32). ``values`` may be a numpy
+    only: pass the bounds again when loading), ``.vol`` (Mitsuba, float32) or ``.nc`` (netCDF, CF
+    density variable, dtype kept; ``cloudfit.xarray_io.write_netcdf``). ``values`` may be a numpy
     array, a torch tensor or a ``forward.grid.DensityGrid`` (then the bounds come from its spec)."""
     values, lower, upper = _grid_args(values, lower, upper)
     p = pathlib.Path(path)
     suffix = p.suffix.lower()
     if suffix == ".vol":
         return write_mitsuba_vol(p, values, lower, upper)
+    if suffix == ".nc":
+        from cloudfit.xarray_io import write_netcdf
+
+        return write_netcdf(p, (values, lower, upper))
     a = _check_values(values, str(p))
     if suffix == ".npz":
         lo, hi = _check_bounds(lower, upper, str(p))
@@ -351,14 +346,15 @@ def save_density_grid(path: str | os.PathLike, values: Any, lower: Any = None, u
         if lower is not None or upper is not None:
             _check_bounds(lower, upper, str(p))
         return _atomic_write(p, "density grid", lambda f: np.save(f, a))
-    raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy or .vol path", got=p.suffix or "(none)",
-                          fix="name the file *.npz, *.npy or *.vol")
+    raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy, .vol or .nc path", got=p.suffix or "(none)",
+                          fix="name the file *.npz, *.npy, *.vol or *.nc")
 
 
 def load_density_grid(path: str | os.PathLike, lower: Any = None, upper: Any = None) -> GridData:
-    """Read a grid: ``.npz`` (density, lower, upper), ``.npy`` with ``lower``/``upper`` given, or
-    ``.vol``. Returns ``GridData(values, lower, upper)`` (unpacks as a 3-tuple). Bounds passed for an
-    ``.npz``/``.vol`` must match the stored ones."""
+    """Read a grid: ``.npz`` (density, lower, upper), ``.npy`` with ``lower``/``upper`` given,
+    ``.vol`` or ``.nc`` (its only 3-D variable, ``cloudfit.xarray_io.read_netcdf``). Returns
+    ``GridData(values, lower, upper)`` (unpacks as a 3-tuple). Bounds passed for an
+    ``.npz``/``.vol``/``.nc`` must match the stored ones."""
     p = _existing(path, "density grid")
     suffix = p.suffix.lower()
     if suffix == ".npz":
@@ -384,11 +380,15 @@ def load_density_grid(path: str | os.PathLike, lower: Any = None, upper: Any = N
         return GridData(_check_values(values, str(p)), *_check_bounds(lower, upper, str(p)))
     elif suffix == ".vol":
         data = read_mitsuba_vol(p)
+    elif suffix == ".nc":  # the only 3-D variable; see cloudfit.xarray_io
+        from cloudfit.xarray_io import read_netcdf
+
+        data = read_netcdf(p)
     else:
-        raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy or .vol file", got=p.suffix or "(none)")
+        raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy, .vol or .nc file", got=p.suffix or "(none)")
     if lower is not None or upper is not None:
         lo, hi = _check_bounds(lower if lower is not None else data.lower, upper if upper is not None else data.upper, str(p))
-        tol = 1e-6 if suffix == ".vol" else 0.0
+        tol = 1e-6 if suffix in (".vol", ".nc") else 0.0
         for key, given, stored in (("lower", lo, data.lower), ("upper", hi, data.upper)):
             if any(abs(a - b) > tol * max(1.0, abs(b)) for a, b in zip(given, stored)):
                 raise GridFormatError("bounds disagree with the file", file=str(p), key=key,
@@ -475,7 +475,10 @@ def _openvdb_module():
 
 def write_openvdb(path: str | os.PathLike, values: Any, lower: Any = None, upper: Any = None,
                   grid_name: str = "density") -> pathlib.Path:
-    """Write a fog-volume FloatGrid ``grid_name`` with the official OpenVDB Python binding (module
+    """**Experimental, never run** (no binding installs here: ``pip install openvdb``, ``pyopenvdb``,
+    ``pyopenvdb-3-8`` find no distribution; see docs/modelling.md).
+
+    Write a fog-volume FloatGrid ``grid_name`` with the official OpenVDB Python binding (module
     ``openvdb``, or ``pyopenvdb`` before OpenVDB 11). Voxel (i, j, k) maps to world
     lower + (i, j, k) * spacing in the index-to-world transform, the VDB convention that a voxel's
     value sits at its index point; that point is our voxel centre, so the transform is offset by half a
@@ -503,15 +506,8 @@ def write_openvdb(path: str | os.PathLike, values: Any, lower: Any = None, upper
     grid.transform = vdb.createLinearTransform(
         [[h[0], 0.0, 0.0, 0.0], [0.0, h[0], 0.0, 0.0], [0.0, 0.0, h[0], 0.0], [t[0], t[1], t[2], 1.0]])
     check_output_path(p, "OpenVDB file")
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".vdb")
-    os.close(fd)
-    try:
-        vdb.write(tmp, grids=[grid])
-        from cloudfit.fsutil import publish_mode
+    from cloudfit.fsutil import atomic_path
 
-        publish_mode(tmp)
-        os.replace(tmp, p)
-    except BaseException:
-        _remove_quietly(tmp)
-        raise
+    with atomic_path(p, suffix=".vdb") as tmp:
+        vdb.write(tmp, grids=[grid])
     return p

@@ -29,7 +29,7 @@ from forward.render import FIRST_ORDER_METHODS, MULTIPLE_SCATTERING_METHODS, Ren
 class DensitySection:
     metaballs: list | None = spec("list", None, doc="inline balls: [{centre = [x, y, z], radius = r, density = d}, ...]")
     metaballs_file: str | None = spec("path", None, doc=".npz (centres, radii, densities) or .toml with [[metaballs]]; relative to the scene file")
-    grid_file: str | None = spec("path", None, doc=".npz (density, lower, upper) or .npy (nx, ny, nz) with grid_lower/grid_upper")
+    grid_file: str | None = spec("path", None, doc=".npz (density, lower, upper), .npy (nx, ny, nz) with grid_lower/grid_upper, .vol (Mitsuba) or .nc (netCDF, CF coordinates in km or m; the only 3-D variable)")
     grid_lower: list | None = spec("vec3", None, unit="km", doc="lower corner of a .npy grid")
     grid_upper: list | None = spec("vec3", None, unit="km", doc="upper corner of a .npy grid")
     resolution: int = spec("int", 96, min=4, max=1024, doc="voxels along the longest axis when voxelising metaballs")
