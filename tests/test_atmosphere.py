@@ -279,8 +279,17 @@ def test_export_sky_convention(tmp_path):
     from cloudfit.sky_export import equirect_directions, equirect_pixel, export_sky
 
     d = equirect_directions(8, 4)
-    # left edge: azimuth 180 (-x); centre: +x; azimuth decreases to the right; zenith at the top
-    assert d[0, 0, 2] > 0.9 or d[1, 0, 0] < 0
+    # left edge: azimuth 180 (-x); centre: +x; azimuth decreases to the right; zenith at the top.
+    # Pixel (row 0, column 0) has u = 1/16, v = 1/8: azimuth 180 - 22.5 = 157.5 deg, elevation
+    # 90 - 22.5 = 67.5 deg; row 1 of column 0: elevation 22.5 deg (values written out by hand)
+    # (cos 67.5 cos 157.5, cos 67.5 sin 157.5, sin 67.5) and (cos 22.5 cos 157.5, cos 22.5 sin 157.5, sin 22.5)
+    np.testing.assert_allclose(d[0, 0].numpy(), [-0.3535534, 0.1464466, 0.9238795], atol=1e-6)
+    np.testing.assert_allclose(d[1, 0].numpy(), [-0.8535534, 0.3535534, 0.3826834], atol=1e-6)
+    # every pixel: unit length and equirect_pixel maps its direction back to the pixel's centre
+    np.testing.assert_allclose(d.norm(dim=-1).numpy(), 1.0, atol=1e-6)
+    for j in range(4):
+        for i in range(8):
+            assert equirect_pixel(d[j, i].numpy(), 8, 4) == pytest.approx((i + 0.5, j + 0.5), abs=1e-5)
     assert d[1, 0, 0] < 0 and d[1, 3, 1] > 0 and d[1, 4, 1] < 0 and d[1, 4, 0] > 0
     x, y = equirect_pixel([1.0, 0.0, 0.0], 1024, 512)
     assert x == pytest.approx(512.0) and y == pytest.approx(256.0)

@@ -47,7 +47,12 @@ def test_tiny_synthetic_recovery():
     assert res.metrics["image_rel_rmse"] < 0.03
     assert 1 <= res.num_balls <= 8
     assert math.isfinite(res.uncertainty["g"]["sigma"])
-    assert abs(float(res.state.g) - target.truth["g"]) < 0.1 < abs(0.4 - target.truth["g"])
+    # g closes at least 80 % of its starting gap (0.327; measured: 96 %, g 0.4 -> 0.739): a g that stays
+    # at 0.4, or moves only part of the way, fails
+    g, truth = float(res.state.g), target.truth["g"]
+    gap0 = abs(0.4 - truth)
+    assert gap0 > 0.3
+    assert abs(g - truth) < 0.2 * gap0, (g, truth)
 
 
 def test_unconstrained_maps_keep_parameters_valid():

@@ -109,31 +109,42 @@ _SUN = Sun(torch.tensor([math.sin(math.radians(60)), 0.0, math.cos(math.radians(
 # slab_radiance(tau, 0.99, 0.85, "henyey_greenstein", mu0=0.5, ..., n_photons=200_000, seed=7,
 # max_order=4) (experiments/ms_failure_maps.py, docs/data/ms_failure_maps.csv; tau 10 with
 # n_photons=200_000 as well). Renderer: h = 1/16 km, 3 x 3 km slab, ms_downsample 2, size 11, r 0.8.
-# The measured relative errors (renderer - MC) / MC are the "measured" entries; the tolerance allows
-# 5 % (absolute, on the relative error) beyond the measured magnitude.
+#
+# What is asserted: the signed relative error (renderer - MC) / MC of the centre pixels' 2nd order,
+# 3rd order and hybrid (reference_pattern+diffusion) total. These are KNOWN errors of the method, not
+# tolerances: docs/multiple-scattering.md, "Slabs: where each method fails" (reference_pattern+diffusion
+# table: tau 2 T30 -56 %, R150 +43 %; tau 10 R150 +33 %, R180 +17 %; the pattern's 2nd order 14-40 %
+# low and its 3rd order -10 to -63 %), per order in the err_o2 / err_o3 columns of
+# docs/data/ms_failure_maps.csv (within 0.3 points of the values here). The renderer is deterministic
+# and the MC numbers are fixed, so the error must lie within ERR_WINDOW of the measured value on BOTH
+# sides: a regression and an unexplained improvement both fail; a deliberate change updates the
+# numbers here and in the doc. The window (2 points) covers float32 / thread-count differences (the
+# 3 x 3 centre pixels themselves spread by 0.3 %); it is about the MC's own 1-sigma (o2 1.7-2.6 %,
+# o3 2.3-2.9 %, total 0.3-0.8 % relative), below which a change is not resolved against this MC.
+ERR_WINDOW = 0.02
 SLAB_CASES = {
     # tau 2, reflection at 150 deg: MC o2 0.0015103 +- 2.6e-5, o3 0.0016507 +- 3.7e-5, total 0.015787 +- 1.2e-4;
-    # measured: o2 -14.3 %, o3 -31.7 %, hybrid total +43 % (before the diffusion's face-flux fix: +131 %;
+    # measured: o2 -14.4 %, o3 -31.7 %, hybrid total +42.9 % (before the diffusion's face-flux fix: +131 %;
     # thin cloud: diffusion does not hold)
     "tau2_R150": dict(tau=2.0, mu=math.cos(math.radians(30)), phi=math.pi, mc_o2=0.0015103, mc_o3=0.0016507,
-                      mc_total=0.015787, err_o2=-0.143, err_o3=-0.317, err_total=0.431),
+                      mc_total=0.015787, err_o2=-0.144, err_o3=-0.317, err_total=0.429),
     # tau 2, transmission at 30 deg: MC o2 0.04309 +- 2.4e-4, o3 0.04405 +- 2.5e-4, total 0.18172 +- 5.3e-4;
-    # measured: o2 -23.2 %, o3 -38.7 %, hybrid total -56.3 % (forward transmission: not diffusion's regime)
+    # measured: o2 -23.1 %, o3 -38.7 %, hybrid total -56.3 % (forward transmission: not diffusion's regime)
     "tau2_T30": dict(tau=2.0, mu=-math.cos(math.radians(30)), phi=0.0, mc_o2=0.04309, mc_o3=0.04405,
-                     mc_total=0.18172, err_o2=-0.232, err_o3=-0.387, err_total=-0.563),
+                     mc_total=0.18172, err_o2=-0.231, err_o3=-0.387, err_total=-0.563),
     # tau 10, reflection at 150 deg: MC o2 0.0015282 +- 2.7e-5, o3 0.0017201 +- 3.6e-5, total 0.054674 +- 3.1e-4;
-    # measured: o2 -35.9 %, o3 -18.3 %, hybrid total +32.7 % (before the face-flux fix: +142 %)
+    # measured: o2 -36.2 %, o3 -18.6 %, hybrid total +32.6 % (before the face-flux fix: +142 %)
     "tau10_R150": dict(tau=10.0, mu=math.cos(math.radians(30)), phi=math.pi, mc_o2=0.0015282, mc_o3=0.0017201,
-                       mc_total=0.054674, err_o2=-0.359, err_o3=-0.183, err_total=0.327),
+                       mc_total=0.054674, err_o2=-0.362, err_o3=-0.186, err_total=0.326),
     # tau 10, back-scattering (180 deg): MC o2 0.0018908 +- 5.0e-5, o3 0.0021304 +- 6.2e-5, total 0.057876 +- 4.6e-4;
-    # measured: o2 -39.5 %, o3 -30.0 %, hybrid total +17.2 % (before the face-flux fix: +94 %)
+    # measured: o2 -39.5 %, o3 -30.0 %, hybrid total +17.4 % (before the face-flux fix: +94 %)
     "tau10_R180": dict(tau=10.0, mu=0.5, phi=math.pi, mc_o2=0.0018908, mc_o3=0.0021304,
-                       mc_total=0.057876, err_o2=-0.395, err_o3=-0.300, err_total=0.172),
+                       mc_total=0.057876, err_o2=-0.395, err_o3=-0.300, err_total=0.174),
 }
 
 
 @pytest.mark.parametrize("case", sorted(SLAB_CASES))
-def test_slab_orders_within_measured_tolerance(case):
+def test_slab_order_errors_match_measured(case):
     c = SLAB_CASES[case]
     med = Medium(c["tau"], 0.99, 0.85, "henyey_greenstein", 0.0)
     out = render(slab_grid(), med, _SUN, ConstantSky(torch.zeros(3)), _camera(c["mu"], c["phi"]),
@@ -144,7 +155,9 @@ def test_slab_orders_within_measured_tolerance(case):
     for name, val, ref, measured in (("order2", o2, c["mc_o2"], c["err_o2"]), ("order3", o3, c["mc_o3"], c["err_o3"]),
                                      ("hybrid total", total, c["mc_total"], c["err_total"])):
         err = (val - ref) / ref
-        assert abs(err) <= abs(measured) + 0.05, f"{case} {name}: error {err:+.3f}, measured {measured:+.3f}"
+        assert measured - ERR_WINDOW < err < measured + ERR_WINDOW, (
+            f"{case} {name}: error {err:+.3f}, measured {measured:+.3f} (docs/multiple-scattering.md): "
+            f"{'worse' if abs(err) > abs(measured) else 'better'} than measured; update the doc if intended")
 
 
 # ---------------------------------------------------------------------------------------------------
