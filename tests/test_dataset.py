@@ -91,13 +91,33 @@ def snapshot(tmp_path_factory) -> Path:
 
 def cli_env(snapshot: Path, **extra) -> dict:
     env = dict(os.environ, PYTHONPATH=str(snapshot), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    env.pop(D.CRASH_ENV, None)
     env.update(extra)
     return env
 
 
-def run_cli(snapshot: Path, args: list[str], cwd: Path, timeout: float = 120, **env) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cloudfit.cli", "generate", *args], cwd=cwd, env=cli_env(snapshot, **env),
+# ``cloudfit generate`` with a crash injected: installs cloudfit.dataset.store's fault hook (None in
+# production), which ends the process with os._exit(99) at the n-th pass through a commit point.
+# argv: "<point>:<n>", then the generate arguments.
+CRASH_MAIN = """
+import os, sys
+from cloudfit.cli import main
+from cloudfit.dataset import store
+point, _, n = sys.argv[1].partition(":")
+passes = [0]
+def hook(name):
+    if name == point:
+        passes[0] += 1
+        if passes[0] >= int(n or 1):
+            os._exit(99)
+store._fault_hook = hook
+sys.exit(main(["generate", *sys.argv[2:]]))
+"""
+
+
+def run_cli(snapshot: Path, args: list[str], cwd: Path, timeout: float = 120, crash_at: str | None = None,
+            **env) -> subprocess.CompletedProcess:
+    entry = ["-m", "cloudfit.cli", "generate"] if crash_at is None else ["-c", CRASH_MAIN, crash_at]
+    return subprocess.run([sys.executable, *entry, *args], cwd=cwd, env=cli_env(snapshot, **env),
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -179,7 +199,7 @@ def _no_render(monkeypatch):
     def boom(*a, **k):  # pragma: no cover - must not be reached
         raise AssertionError("rendering started")
 
-    monkeypatch.setattr(D, "render_sample_files", boom)
+    monkeypatch.setattr(D.runners, "render_sample_files", boom)  # what the in-process runner calls
 
 
 def test_bad_config_or_output_fails_before_rendering(tmp_path, monkeypatch, capsys):
@@ -459,7 +479,7 @@ def test_crash_at_every_commit_step_then_resume(tmp_path, snapshot, reference):
     out = tmp_path / "ds"
     args = ["--config", str(cfg), "-o", str(out), "--workers", "1", "--quiet"]
     for point in ("mid_sample:3", "before_rename:2", "after_rename:2", "before_manifest:1"):
-        r = run_cli(snapshot, args, cwd=tmp_path, **{D.CRASH_ENV: point})
+        r = run_cli(snapshot, args, cwd=tmp_path, crash_at=point)
         assert r.returncode == 99, (point, r.stderr[-2000:])
         assert not (out / "manifest.jsonl").exists()
         for d in (out / "samples").iterdir():  # whatever is in samples/ is whole
