@@ -335,8 +335,13 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
 
 class _ImplicitSolve(torch.autograd.Function):
     """x = (I - T)^-1 b for T(x, *params) linear in x; backward by the adjoint solve
-    lambda = (I - T^T)^-1 g (T^T from one retained autograd graph of T), grad_b = lambda,
-    grad_params = (dT/dparams)^T lambda."""
+    lambda = (I - T^T)^-1 g, grad_b = lambda, grad_params = (dT/dparams)^T lambda.
+
+    First derivatives (``create_graph`` off): T^T comes from one retained autograd graph of T, and
+    the adjoint is a plain GMRES solve. Second derivatives (``create_graph`` on: gradgradcheck, a
+    JVP by the double-VJP trick): the adjoint is solved through this same Function with the
+    operator v -> T^T v (a VJP of T at x = 0, exact since T is linear in x), so lambda is itself
+    differentiable in g and the params, and (dT/dparams)^T lambda is taken with ``create_graph``."""
 
     @staticmethod
     def forward(ctx, b, T, options, *params):
@@ -344,14 +349,18 @@ class _ImplicitSolve(torch.autograd.Function):
         with torch.no_grad():
             x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **options)
         ctx.T, ctx.options, ctx.shape = T, options, shape
-        ctx.save_for_backward(x.reshape(shape), *params)
+        out = x.reshape(shape)
+        ctx.save_for_backward(out, *params)  # the output itself: in a double backward x carries its graph
         options.setdefault("_info", []).append(info)
-        return x.reshape(shape)
+        return out
 
     @staticmethod
     def backward(ctx, grad_x):
         x, *params = ctx.saved_tensors
         shape = ctx.shape
+        opts = {k: v for k, v in ctx.options.items() if not k.startswith("_")}
+        if torch.is_grad_enabled():
+            return _ImplicitSolve._differentiable_backward(ctx.T, opts, shape, x, params, grad_x, ctx.needs_input_grad)
         with torch.enable_grad():
             xd = x.detach().requires_grad_(True)
             pd = [p.detach().requires_grad_(p.requires_grad) for p in params]
@@ -361,13 +370,31 @@ class _ImplicitSolve(torch.autograd.Function):
                 (gv,) = torch.autograd.grad(y, xd, v.reshape(shape), retain_graph=True)
                 return gv.reshape(-1)
 
-            opts = {k: v for k, v in ctx.options.items() if not k.startswith("_")}
             lam, _ = gmres(lambda v: v - transpose(v), grad_x.reshape(-1).contiguous(), **opts)
             lam = lam.reshape(shape)
             wanted = [p for p in pd if p.requires_grad]
             grads = torch.autograd.grad(y, wanted, lam, allow_unused=True) if wanted else []
         it = iter(grads)
         out = [next(it) if p.requires_grad else None for p in pd]
+        return (lam, None, None, *out)
+
+    @staticmethod
+    def _differentiable_backward(T, opts, shape, x, params, grad_x, needs):
+        def transposed(v, *p):  # T^T v: linear in v, differentiable in v and p
+            with torch.enable_grad():
+                z = torch.zeros(shape, dtype=v.dtype, device=v.device, requires_grad=True)
+                (gv,) = torch.autograd.grad(T(z, *p), z, v, create_graph=True)
+            return gv
+
+        lam = _ImplicitSolve.apply(grad_x.contiguous(), transposed, dict(opts), *params)
+        # the partial derivative in the params at fixed x: x itself depends on the params (through
+        # this Function), so differentiate with respect to aliases of the params that x was not
+        # computed from; the aliases keep the params' graph for the next derivative
+        alias = [p.view_as(p) for p in params]
+        wanted = [a for a, need in zip(alias, needs[3:]) if need]
+        grads = torch.autograd.grad(T(x, *alias), wanted, lam, create_graph=True, allow_unused=True) if wanted else []
+        it = iter(grads)
+        out = [next(it) if need else None for need in needs[3:]]
         return (lam, None, None, *out)
 
 

@@ -90,13 +90,22 @@ def test_gmres_and_adjoint_solve():
     bp = b[:8].clone().requires_grad_()
     fn = lambda bb, MM: implicit_linear_solve(T, bb, (MM,), tol=1e-13, restart=30, max_iter=300)[0]  # noqa: E731
     assert torch.autograd.gradcheck(fn, (bp, Ap), eps=1e-6, atol=1e-7, rtol=1e-5)
+    # second derivatives: the adjoint is solved through the same Function (a differentiable backward)
+    assert torch.autograd.gradgradcheck(fn, (bp, Ap), eps=1e-6, atol=1e-6, rtol=1e-4)
+    # and they are the true ones: d/dM of grad_b <c, x> = d/dM (I - M^T)^-1 c, against the closed form
+    c = torch.randn(8, generator=g, dtype=D)
+    (gb,) = torch.autograd.grad((fn(bp, Ap) * c).sum(), bp, create_graph=True)
+    (h,) = torch.autograd.grad(gb[0], Ap)
+    Minv = torch.linalg.inv(torch.eye(8, dtype=D) - Ap.detach())
+    lam = Minv.t() @ c  # grad_b = (I - M)^-T c; d lam_0 / dM_ij = lam_i (I - M)^-1_j0
+    torch.testing.assert_close(h, lam[:, None] * Minv[:, 0][None, :], atol=1e-9, rtol=1e-7)
 
 
 def test_render_with_discrete_ordinates_gradcheck():
     """float64 gradcheck of the orders >= 2 through the whole render (voxelise -> sun sweep ->
     delta-M -> ordinates solve with its adjoint -> scaled camera march) in centres, extinction,
     albedo, g and the sun direction (of a weighted sum of the pixels: one adjoint solve per check).
-    Second derivatives are not supported (the adjoint's backward is not itself differentiable).""" 
+    Second derivatives: ``test_render_with_discrete_ordinates_gradgradcheck``.""" 
     from forward.camera import PinholeCamera
     from forward.grid import DensityGrid
     from forward.lights import ConstantSky, Sun
@@ -125,6 +134,42 @@ def test_render_with_discrete_ordinates_gradcheck():
               torch.tensor([0.4, -0.5, 0.77], dtype=D, requires_grad=True))
     assert float(fn(*inputs).detach().abs().max()) > 0
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+
+
+def test_render_with_discrete_ordinates_gradgradcheck():
+    """float64 gradgradcheck through the whole render with the sun's and the sky's orders >= 2 in
+    the ordinates solve, in extinction, albedo and g: the adjoint's backward is itself
+    differentiable (a JVP by the double-VJP trick, Hessian-vector products)."""
+    from forward.camera import PinholeCamera
+    from forward.grid import DensityGrid
+    from forward.lights import ConstantSky, Sun
+    from forward.metaballs import grid_spec_for_metaballs, voxelize_metaballs
+    from forward.render import RenderSettings, render
+
+    c = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.1, 0.1]], dtype=D)
+    r = torch.tensor([0.35, 0.25], dtype=D)
+    d = torch.tensor([1.0, 0.8], dtype=D)
+    spec = grid_spec_for_metaballs(c, r, 5)
+    grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D),
+                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 2, 2)
+    settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=2,
+                              ordinates_tol=1e-11, ms_downsample=1, sky_elements=6)
+    sun_dir = torch.tensor([0.4, -0.5, 0.77], dtype=D)
+
+    def fn(ext, albedo, g):
+        med = Medium(ext, albedo, g, "henyey_greenstein", 0.0)
+        out = render(grid, med, Sun(sun_dir / sun_dir.norm(), torch.ones(3, dtype=D)),
+                     ConstantSky(torch.full((3,), 0.3, dtype=D)), cam, settings)
+        img = out.components["sun_ordinates"] + out.components["sky_ordinates"]
+        return (img * torch.linspace(0.5, 1.5, img.numel(), dtype=D).reshape(img.shape)).sum()[None]
+
+    inputs = (torch.tensor(6.0, dtype=D, requires_grad=True), torch.tensor(0.95, dtype=D, requires_grad=True),
+              torch.tensor(0.6, dtype=D, requires_grad=True))
+    y = fn(*inputs)
+    (h,) = torch.autograd.grad(torch.autograd.grad(y, inputs[0], create_graph=True)[0], inputs[0])
+    assert float(y.detach()) > 0 and float(h) != 0.0  # a real, non-zero second derivative is checked
+    assert torch.autograd.gradgradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-4)
 
 
 def test_conservative_cloud_vanishes_in_a_uniform_sky():
