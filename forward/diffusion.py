@@ -132,13 +132,17 @@ def conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
 
 
 class _Solve(torch.autograd.Function):
+    """x = A^-1 b by CG; ``info`` (a dict or None) receives the forward solve's cg_iterations,
+    cg_residual and cg_converged (the caller's own object: nothing is kept on the class)."""
+
     @staticmethod
-    def forward(ctx, D, sigma_a, b, spacing, cloud, max_iter, tol):
+    def forward(ctx, D, sigma_a, b, spacing, cloud, max_iter, tol, info):
         with torch.no_grad():
             x, it, res = conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter, tol)
         ctx.save_for_backward(D, sigma_a, x, cloud)
         ctx.spacing, ctx.max_iter, ctx.tol = spacing, max_iter, tol
-        _Solve.last_info = dict(cg_iterations=it, cg_residual=res)
+        if info is not None:
+            info.update(cg_iterations=it, cg_residual=res, cg_converged=bool(res < tol))
         return x
 
     @staticmethod
@@ -148,7 +152,7 @@ class _Solve(torch.autograd.Function):
         create_graph = torch.is_grad_enabled()  # a double backward (e.g. JVPs by the double-vjp trick)
         # adjoint: lam = A^-T grad_x = A^-1 grad_x (A is symmetric; clear-air rows are the identity), the
         # same solve applied through the differentiable op so that this backward is itself differentiable
-        lam = _Solve.apply(D, sigma_a, grad_x, spacing, cloud, ctx.max_iter, ctx.tol)
+        lam = _Solve.apply(D, sigma_a, grad_x, spacing, cloud, ctx.max_iter, ctx.tol, None)
         lc, xc = lam * cloud, x * cloud
         # dL/dtheta = -lam^T (dA/dtheta) x. sigma_a enters A as cloud sigma_a phi:
         g_sigma = -(cloud * lc * xc) if ctx.needs_input_grad[1] else None
@@ -166,17 +170,18 @@ class _Solve(torch.autograd.Function):
                 (g_D,) = torch.autograd.grad(ks, D_in, grad_outputs=cot, create_graph=create_graph)
         if g_sigma is not None and g_sigma.dim() > 3:  # several right-hand sides share D and sigma_a
             g_sigma = g_sigma.sum(tuple(range(g_sigma.dim() - 3)))
-        return g_D, g_sigma, lam, None, None, None, None
+        return g_D, g_sigma, lam, None, None, None, None, None
 
 
-_Solve.last_info = {}
-
-
-def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
+def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6, info: dict | None = None):
     """x = A^-1 b, differentiable in D, sigma_a and b through the adjoint (``cloud``: 1 on cloud
     cells, 0 on clear air, not differentiated); b may carry leading dims (several right-hand sides
-    solved together)."""
-    return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol)
+    solved together). D, sigma_a, cloud (nx, ny, nz), b and x (..., nx, ny, nz).
+
+    ``info``: an optional dict that receives the forward CG's ``cg_iterations`` (int),
+    ``cg_residual`` (largest relative residual over the right-hand sides) and ``cg_converged``
+    (residual < tol); the adjoint solves of the backward pass do not write to it."""
+    return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol, info)
 
 
 def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
@@ -232,7 +237,10 @@ def diffusion_source(
     approximation for wide fields of view) from one solve.
 
     With ``source_is_reduced`` the ``sun_transmittance`` argument is taken as the already
-    similarity-scaled incident light (used for sky light: sum over elements of E_l t_l^(1 - a g_m))."""
+    similarity-scaled incident light (used for sky light: sum over elements of E_l t_l^(1 - a g_m)).
+
+    Returns (src, info): ``info`` is this solve's CG record (``cg_iterations``, ``cg_residual``,
+    ``cg_converged``; see ``solve_diffusion``), which the renderer passes on in its result's info."""
     dt = extinction.dtype
     albedo = torch.as_tensor(albedo, dtype=dt, device=extinction.device)
     gm = torch.as_tensor(mean_cosine, dtype=dt, device=extinction.device)
@@ -254,14 +262,15 @@ def diffusion_source(
         reduced_beam = torch.exp((1 - albedo * gm) * torch.log(sun_transmittance.clamp_min(1e-30)))
     Q = albedo * (1 - gm) * sigma * reduced_beam
     b = Q * cloud
-    phi = solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter, tol)
+    info: dict = {}
+    phi = solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter, tol, info=info)
     flux = face_fluxes(D, phi, spacing, cloud)
     scale = albedo / (4 * math.pi)
     if direct is None and not source_is_reduced:
         direct = sun_transmittance
     iso = phi if direct is None else phi + (1 - gm) * (reduced_beam - direct).clamp_min(0.0) * cloud
     src = torch.cat([(scale * iso).unsqueeze(-4), scale * 3 * gm * flux], -4)
-    return src, dict(_Solve.last_info)
+    return src, info
 
 
 def evaluate_directional(src: torch.Tensor, ray_direction: torch.Tensor) -> torch.Tensor:

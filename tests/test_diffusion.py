@@ -117,7 +117,8 @@ def test_slab_fluxes_match_monte_carlo(tau, tol_r, tol_t):
         assert T == pytest.approx(T_mc, rel=tol_t), (T, T_mc)
     # the cell-centred flux points out of the slab at both faces
     assert float(fz[nz - 1]) > 0 and float(fz[0]) < 0
-    assert info["cg_residual"] < 1e-5
+    # the solve's own CG record, returned with the source (no class-level state)
+    assert info["cg_residual"] < 1e-5 and info["cg_converged"] and info["cg_iterations"] > 0
 
 
 def test_diffusion_uses_each_rays_own_direction():

@@ -1,6 +1,8 @@
 """The torch <-> JAX bridge serves exact derivatives: its JAX gradient, JVPs, Jacobian (forward and
 reverse) and transposed linearisation equal torch autograd's own to 1e-6 in float64, on the real
-fit objective (render of a small metaball cloud)."""
+fit objective (render of a small metaball cloud). It uses public JAX APIs only, leaves JAX's x64
+setting as it found it, and turns exceptions raised inside its callbacks into a status and a
+solver error instead of a JAX crash."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ jax = pytest.importorskip("jax")
 pytest.importorskip("optimistix")
 
 from cloudfit.fit import FitOptions, build_model, initial_state, render_scene_target  # noqa: E402
-from cloudfit.fit.jax_bridge import TorchFunction, jax_function  # noqa: E402
+from cloudfit.fit.jax_bridge import TorchFunction, jax_function, x64  # noqa: E402
 from cloudfit.fit.losses import Objective, build_levels  # noqa: E402
 from cloudfit.fit.params import FitParameters  # noqa: E402
 from cloudfit.fit.targets import random_cloud_scene  # noqa: E402
@@ -20,6 +22,12 @@ from cloudfit.fit.targets import random_cloud_scene  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 TOL = 1e-6
+
+
+@pytest.fixture
+def x64_on():
+    with x64():
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +54,7 @@ def _rel(a, b):
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-300))
 
 
-def test_bridge_gradient_and_jvp_match_torch(problem):
+def test_bridge_gradient_and_jvp_match_torch(problem, x64_on):
     obj, u = problem
     P, N = u.numel(), obj.num_residuals()
     tf = TorchFunction(obj.residuals, P, N, dtype=torch.float64)
@@ -90,6 +98,14 @@ def test_bridge_gradient_and_jvp_match_torch(problem):
     assert _rel(ct, J.T @ v) < TOL
     assert _rel(lin(jnp.asarray(t)), J @ t) < TOL
 
+    # reverse-only mode (custom_vjp, BFGS): the gradient of the scalar loss is one torch VJP
+    tl = TorchFunction(lambda y: 0.5 * (obj.residuals(y) ** 2).sum().reshape(1), P, 1)
+    fl = jax_function(tl, mode="vjp")
+    gl = jax.jit(jax.grad(lambda y: fl(y)[0]))(u_j)
+    assert _rel(gl, g_t.numpy()) < TOL
+    assert tl.stats["jvps"] == 0 and tl.stats["vjps"] == 1
+    assert tf.errors == [] and tl.errors == []
+
 
 def test_bridge_adjoint_check(problem):
     """<v, J t> = <J^T v, t> holds on the render objective; a model whose custom backward is not
@@ -118,7 +134,7 @@ def test_bridge_adjoint_check(problem):
         bad.check_adjoint(np.array([0.3, -0.2]))
 
 
-def test_bridge_cost_scales_with_parameters(problem):
+def test_bridge_cost_scales_with_parameters(problem, x64_on):
     """A Jacobian costs P torch JVPs (one double-vjp pass each), independent of the pixel count."""
     obj, u = problem
     P, N = u.numel(), obj.num_residuals()
@@ -130,7 +146,7 @@ def test_bridge_cost_scales_with_parameters(problem):
     assert N > P
 
 
-def test_optimistix_solvers_through_bridge():
+def test_optimistix_solvers_through_bridge(x64_on):
     """LM, Dogleg, Gauss-Newton and BFGS solve a small torch least-squares problem through the bridge."""
     import optimistix as optx
 
@@ -146,9 +162,168 @@ def test_optimistix_solvers_through_bridge():
         sol = optx.least_squares(lambda y, a: f(y), solver, jnp.zeros(3), max_steps=100, throw=False)
         assert sol.result == optx.RESULTS.successful
         np.testing.assert_allclose(np.asarray(sol.value), truth.numpy(), atol=1e-7)
+    # BFGS on the forward-mode function (gradient by JAX's transpose of J @ t) ...
     sol = optx.minimise(lambda y, a: 0.5 * jnp.sum(f(y) ** 2), optx.BFGS(1e-10, 1e-12), jnp.zeros(3), max_steps=200,
                         throw=False)
     np.testing.assert_allclose(np.asarray(sol.value), truth.numpy(), atol=1e-6)
+    # ... and on the reverse-only scalar loss (custom_vjp), with the status as aux
+    tl = TorchFunction(lambda x: 0.5 * (fn(x) ** 2).sum().reshape(1), 3, 1)
+    fl = jax_function(tl, mode="vjp", with_status=True)
+
+    def loss(y, a):
+        out, status = fl(y)
+        return out[0], status.astype(y.dtype)
+
+    sol = optx.minimise(loss, optx.BFGS(1e-10, 1e-12), jnp.zeros(3), has_aux=True, max_steps=200, throw=False)
+    np.testing.assert_allclose(np.asarray(sol.value), truth.numpy(), atol=1e-6)
+    assert float(sol.aux) == 0.0 and tl.errors == []
+    tl.check_status(0)
+
+
+def _tiny_objective(fail_after=None, fail_in_graph=False):
+    """A 3-parameter, 4-residual least-squares objective with the fit objective's interface; it
+    raises RuntimeError("boom ...") from the (fail_after + 1)-th evaluation on, or whenever a graph
+    is built (``fail_in_graph``: the value works, the Jacobian does not)."""
+    from types import SimpleNamespace
+
+    A = torch.tensor([[1.0, 0.5, 0.0], [0.2, 1.0, 0.3], [0.0, 0.4, 1.0], [0.3, 0.0, 0.7]], dtype=torch.float64)
+    truth = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    calls = {"n": 0}
+
+    def residuals(x):
+        calls["n"] += 1
+        if fail_after is not None and calls["n"] > fail_after:
+            raise RuntimeError(f"boom at evaluation {calls['n']}")
+        if fail_in_graph and x.requires_grad:
+            raise RuntimeError("boom in the graph")
+        return torch.sin(A @ x) - torch.sin(A @ truth)
+
+    obj = SimpleNamespace(residuals=residuals, num_residuals=lambda: 4,
+                          loss=lambda x: (residuals(x) ** 2).sum())
+    return obj, truth, SimpleNamespace(rtol=1e-10, atol=1e-12)
+
+
+def test_bridge_uses_public_jax_only_and_keeps_x64_as_it_was():
+    """No private or internal JAX modules; importing the bridge and solvers does not flip x64, and a
+    solve runs in float64 (it reaches the solution to 1e-9) yet leaves the setting as it was."""
+    import pathlib
+    import subprocess
+    import sys
+
+    from cloudfit.fit import jax_bridge
+    from cloudfit.fit.jax_solvers import make_jax_solver
+
+    src = pathlib.Path(jax_bridge.__file__).read_text()
+    for private in ("jax.interpreters", "jax.core", "jax._src", "jax.extend", "jax.config.update"):
+        assert private not in src, private
+    code = ("import jax; before = bool(jax.config.jax_enable_x64); "
+            "import cloudfit.fit.jax_bridge, cloudfit.fit.jax_solvers; "
+            "assert bool(jax.config.jax_enable_x64) == before == False, jax.config.jax_enable_x64")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root, timeout=120)
+
+    before = bool(jax.config.jax_enable_x64)
+    for name in ("lm", "bfgs"):
+        obj, truth, opts = _tiny_objective()
+        solver = make_jax_solver(name, obj, torch.zeros(3, dtype=torch.float64), opts, 100)
+        assert bool(jax.config.jax_enable_x64) == before
+        for _ in range(100):
+            _, done = solver.step()
+            assert bool(jax.config.jax_enable_x64) == before
+            if done:
+                break
+        assert done and solver.result_name == "successful", solver.message
+        assert solver.y.dtype == jnp.float64
+        np.testing.assert_allclose(solver.u.numpy(), truth.numpy(), atol=1e-7 if name == "lm" else 1e-6)
+        # a checkpoint round trip keeps the float64 state
+        solver.load_state_dict(solver.state_dict())
+        assert solver.y.dtype == jnp.float64 and bool(jax.config.jax_enable_x64) == before
+    with x64():
+        assert jax.config.jax_enable_x64
+    assert bool(jax.config.jax_enable_x64) == before
+
+
+@pytest.mark.parametrize("mode", ["jvp", "vjp"])
+def test_exception_inside_a_callback_becomes_a_status(mode, x64_on):
+    """An objective that raises inside a callback gives NaN outputs, a status flag and the original
+    message in the function's own error record, never an exception through JAX."""
+    from cloudfit.fit.jax_bridge import (STATUS_JACOBIAN_FAILED, STATUS_OK, STATUS_VALUE_FAILED,
+                                         BridgeCallbackError)
+
+    obj, _, _ = _tiny_objective(fail_after=0)
+    tf = TorchFunction(obj.residuals, 3, 4)
+    f = jax.jit(jax_function(tf, mode=mode, with_status=True))
+    y, status = f(jnp.full(3, 0.1))
+    assert np.isnan(np.asarray(y)).all() and int(status) == STATUS_VALUE_FAILED
+    assert tf.errors and "RuntimeError: boom" in tf.errors[0]
+    with pytest.raises(BridgeCallbackError, match="boom at evaluation"):
+        tf.check_status(status)
+    assert tf.errors == []  # cleared by check_status
+
+    obj, _, _ = _tiny_objective(fail_in_graph=True)
+    tf = TorchFunction(obj.residuals, 3, 4)
+    f = jax_function(tf, mode=mode, with_status=True)
+    y, status = jax.jit(f)(jnp.full(3, 0.1))
+    assert np.isfinite(np.asarray(y)).all() and int(status) == STATUS_OK  # the value needs no graph
+    if mode == "jvp":
+        (y, status), (dy, _) = jax.jvp(f, (jnp.full(3, 0.1),), (jnp.ones(3),))
+        assert int(status) == STATUS_JACOBIAN_FAILED and np.isnan(np.asarray(dy)).all()
+        assert np.isfinite(np.asarray(y)).all()
+    else:
+        g = jax.grad(lambda u: jnp.sum(f(u)[0]))(jnp.full(3, 0.1))  # the VJP's failure: NaN + record
+        assert np.isnan(np.asarray(g)).all()
+    with pytest.raises(BridgeCallbackError, match="boom in the graph"):
+        tf.check_status(status)
+
+
+@pytest.mark.parametrize("name", ["lm", "dogleg", "bfgs"])
+def test_objective_raising_inside_a_solve_gives_a_solver_error(name):
+    """The solver's step ends with a NaN loss and a "solver error" message carrying the original
+    exception (the fit loop reports FitStatus.solver_error), not a JAX crash; the last finite
+    iterate is kept."""
+    from cloudfit.fit.jax_solvers import make_jax_solver
+
+    before = bool(jax.config.jax_enable_x64)
+    obj, _, opts = _tiny_objective(fail_after=6)
+    solver = make_jax_solver(name, obj, torch.zeros(3, dtype=torch.float64), opts, 50)
+    losses = []
+    for _ in range(50):
+        loss, done = solver.step()
+        losses.append(loss)
+        if done or not np.isfinite(loss):
+            break
+    assert not np.isfinite(losses[-1]), losses
+    assert solver.message.startswith("solver error: ") and "RuntimeError: boom at evaluation" in solver.message
+    assert solver.result_name == "error"
+    assert torch.isfinite(solver.last_finite_u).all()
+    assert bool(jax.config.jax_enable_x64) == before
+
+
+def test_fit_reports_a_callback_error_as_solver_error(monkeypatch):
+    """Through the fit loop: the objective raising inside the LM's callbacks ends the fit with
+    FitStatus.solver_error and the original message."""
+    from cloudfit.fit import FitStatus, fit
+    from cloudfit.fit.losses import Objective as Obj
+
+    torch.set_num_threads(1)
+    target = render_scene_target(random_cloud_scene(2, n_balls=2, size=16, resolution=12), name="bridge-err")
+    orig = Obj.residuals
+    graphs = {"n": 0}
+
+    def residuals(self, u):
+        if u.requires_grad:  # a graph: the first (the adjoint check at the start point) works, later ones
+            graphs["n"] += 1  # (the Jacobians inside the LM's callbacks at new points) raise
+            if graphs["n"] > 1:
+                raise RuntimeError("boom from the objective")
+        return orig(self, u)
+
+    monkeypatch.setattr(Obj, "residuals", residuals)
+    opts = FitOptions(levels=0, iters=[3], solver="lm", final_solver="lm", max_balls=3, uncertainty=False,
+                      prune=False, grow=False, model="scene")
+    res = fit(target, opts, progress=False)
+    assert graphs["n"] > 1
+    assert res.status is FitStatus.solver_error, (res.status, res.message)
+    assert "boom from the objective" in res.message
 
 
 def test_bridge_forward_mode_through_the_diffusion_solve():

@@ -1,42 +1,54 @@
 """A torch <-> JAX bridge with exact derivatives, for driving the torch forward model with optimistix.
 
-Design
-------
-A torch function ``f: R^P -> R^N`` (here: unconstrained fit parameters -> weighted residuals) is
-exposed to JAX as three custom JAX primitives whose implementations call back into torch on the
-host (``jax.pure_callback``):
+Design (public JAX APIs only: ``jax.pure_callback``, ``jax.custom_jvp``, ``jax.custom_vjp``,
+``jax.ShapeDtypeStruct``, ``jax.numpy``, ``jax.enable_x64``)
+-----------------------------------------------------------------------------------------------
+A torch function ``f: R^P -> R^N`` (here: unconstrained fit parameters (P,) -> weighted residuals
+(N,)) is held by a ``TorchFunction`` and exposed to JAX by ``jax_function`` in one of two modes:
 
-* ``torch_call_p(u)      -> f(u)``                 value;
-* ``torch_jvp_p(u, t)    -> J(u) t``               linear in ``t``; its transpose is ``torch_vjp_p``;
-* ``torch_vjp_p(u, v)    -> J(u)^T v``             linear in ``v``; its transpose is ``torch_jvp_p``.
+* ``mode="jvp"`` (the least-squares solvers LM, Dogleg, Gauss-Newton): a ``jax.custom_jvp`` whose
+  value is a ``pure_callback`` to ``f`` and whose JVP rule materialises the Jacobian ``J`` (N, P)
+  with one more callback (at the primal point only) and returns the tangent ``J @ t``. ``J`` is a
+  primal value, so the tangent is linear in ``t`` and JAX transposes ``J @ t`` by itself:
+  ``jax.jvp`` / ``jax.linearize`` / ``jax.jacfwd`` (optimistix's ``jac="fwd"``, lineax's
+  materialisation for QR) and ``jax.grad`` / ``jax.vjp`` / ``jax.jacrev`` /
+  ``jax.linear_transpose`` of a linearisation (the Dogleg's gradient ``J^T r``) all work, and a
+  batch of tangents costs one Jacobian.
+* ``mode="vjp"`` (BFGS on the scalar loss): a ``jax.custom_vjp`` whose backward is one torch VJP
+  ``J^T v`` (one reverse pass, no Jacobian); reverse mode only (``jax.grad``; ``jax.linearize``
+  followed by ``jax.linear_transpose``, as optimistix's BFGS does with ``autodiff_mode="bwd"``).
 
-``torch_call_p``'s JVP rule emits ``torch_jvp_p``; because ``torch_jvp_p`` has a transpose rule, the
-*same* JAX function works under forward mode (``jax.jvp``, ``jax.linearize``, ``jax.jacfwd``: what
-optimistix's least-squares solvers use with their default ``jac="fwd"``), reverse mode
-(``jax.grad``, ``jax.vjp``, ``jax.linear_transpose`` of a linearisation: what ``BFGS`` and the
-Dogleg's gradient use) and ``jax.vmap`` over tangents (batching rule: a whole batch of tangents is
-one host call). A plain ``jax.custom_vjp`` cannot serve forward mode, and a ``jax.custom_jvp``
-whose tangent is a ``pure_callback`` cannot be transposed; primitives with both rules can do both.
-
-On the torch side (``TorchFunction``) everything is computed by torch autograd, never by finite
-differences:
+On the torch side (``TorchFunction``) derivatives come from torch autograd, never finite differences:
 
 * VJP ``J^T v``: one reverse pass (``torch.autograd.grad``) through the retained graph of ``f(u)``;
 * JVP ``J t``: the **double-vjp trick**: ``g(w) = J^T w`` is computed with ``create_graph=True``
   (it is linear in the dummy cotangent ``w``), and ``J t = d/dw <g(w), t>`` is one more reverse
-  pass through that graph. (``torch.func.jvp`` / forward-mode AD would be the direct route, but
-  ``grid_sample`` has no forward-mode derivative in torch; its double backward exists.)
-* when a batch of at least ``P`` tangents arrives (``jax.jacfwd``, a QR factorisation in
-  optimistix), the Jacobian ``J`` (N x P) is materialised by ``P`` such JVPs with the unit vectors
-  and cached for the current ``u``; later JVPs and VJPs at the same point are matrix products.
+  pass through that graph. (``torch.func.jvp`` would be the direct route, but ``grid_sample`` has
+  no forward-mode derivative in torch; its double backward exists.) ``check_adjoint`` verifies
+  ``<v, J t> = <J^T v, t>`` once before a solver trusts these JVPs.
+* the Jacobian (N, P) is ``P`` such JVPs with the unit vectors, cached for the current ``u``.
 
-So the cost of a Jacobian is one forward pass, one double-graph build and ``P`` extra reverse
-passes: it scales with the number of parameters, not with the number of pixels. Everything is
-cached for the last point ``u`` (a solver re-linearising at a rejected step's origin pays nothing).
+So a Jacobian costs one forward pass, one double-graph build and ``P`` extra reverse passes: it
+scales with the number of parameters, not with the number of pixels. Values are cached for the last
+few points, graph and Jacobian for the last one. In ``mode="jvp"`` every linearisation point pays
+for its Jacobian (also a trial point the solver then rejects), since a ``custom_jvp`` rule cannot
+defer the callback until a product is needed.
 
-x64: importing this module turns on ``jax_enable_x64`` (float64 is needed for the 1e-6 checks and
-for well-conditioned Gauss-Newton steps). ``forward`` never imports jax; only ``cloudfit.fit``'s
-JAX modules do.
+Errors: a Python exception must not escape a ``pure_callback`` (undefined behaviour by JAX's
+docs), so every host callback catches it, records ``"<callback>: <Type>: <message>"`` in the
+``TorchFunction``'s own ``errors`` list (one per solve: nothing global) and returns NaN-filled
+outputs plus an int32 status code (``STATUS_OK`` or one of the ``STATUS_*`` flags).
+``jax_function(..., with_status=True)`` returns ``(y, status)`` (value and Jacobian failures
+OR-ed together); the VJP of ``mode="vjp"`` can only return a NaN gradient (a cotangent has no room
+for a status) and is seen through ``errors``. After the JAX computation returns, Python calls
+``TorchFunction.check_status(status)``, which raises ``BridgeCallbackError`` with the original
+message; the solvers turn it into the fit's ``solver_error`` status.
+
+x64: float64 is needed for the 1e-6 checks and well-conditioned Gauss-Newton steps, but this module
+does not touch JAX's global configuration. ``x64()`` is a context manager (``jax.enable_x64(True)``)
+that turns it on for the enclosed code only and restores the previous value on exit; the solvers
+enter it around every ``init`` / ``step`` / checkpoint load. ``forward`` never imports jax; only
+``cloudfit.fit``'s JAX modules do.
 """
 
 from __future__ import annotations
@@ -48,22 +60,39 @@ import numpy as np
 import torch
 
 import jax
+import jax.numpy as jnp
 
-jax.config.update("jax_enable_x64", True)
+__all__ = ["TorchFunction", "BridgeAdjointError", "BridgeCallbackError", "jax_function", "x64",
+           "STATUS_OK", "STATUS_VALUE_FAILED", "STATUS_JACOBIAN_FAILED", "STATUS_VJP_FAILED"]
 
-import jax.numpy as jnp  # noqa: E402
-from jax.extend.core import Primitive  # noqa: E402
-from jax.interpreters import ad, batching, mlir  # noqa: E402
-
-__all__ = ["TorchFunction", "BridgeAdjointError", "jax_function", "torch_call_p", "torch_jvp_p", "torch_vjp_p"]
+STATUS_OK = 0
+STATUS_VALUE_FAILED = 1  # f(u) raised
+STATUS_JACOBIAN_FAILED = 2  # building J(u) raised
+STATUS_VJP_FAILED = 4  # J(u)^T v raised
+_MAX_ERRORS = 20
 
 
 class BridgeAdjointError(RuntimeError):
     """The torch model's JVPs (double backward) disagree with its VJPs: forward mode is unavailable."""
 
 
+class BridgeCallbackError(RuntimeError):
+    """The torch function raised inside a JAX callback; the message is the original exception's."""
+
+
+def x64():
+    """Context manager: ``jax_enable_x64`` on inside, the previous value restored on exit (also on
+    an exception). Arrays made inside keep their float64 dtype outside; code that traces or creates
+    JAX arrays for a float64 solve (``jnp.asarray``, ``jax.jit`` calls) belongs inside."""
+    enable = getattr(jax, "enable_x64", None)
+    if enable is None:  # pragma: no cover - older JAX spells it jax.experimental.enable_x64
+        from jax.experimental import enable_x64 as enable
+    return enable(True)
+
+
 class TorchFunction:
-    """A torch map ``R^P -> R^N`` with cached value, graph, JVPs, VJPs and Jacobian at the last point.
+    """A torch map ``R^P -> R^N`` with cached value, graph, JVPs, VJPs and Jacobian at the last point,
+    and the host callbacks of ``jax_function`` (``host_*``: never raise, see the module docstring).
 
     Args:
         fn: torch function taking a (P,) tensor and returning an (N,) tensor, differentiable by autograd.
@@ -83,6 +112,7 @@ class TorchFunction:
         self._double: tuple | None = None  # (w, gx)
         self._jac: np.ndarray | None = None
         self._recent: "OrderedDict[bytes, np.ndarray]" = OrderedDict()  # values at the last few points
+        self.errors: list[str] = []  # what the host callbacks caught, oldest first (at most _MAX_ERRORS)
 
     # -- cache --------------------------------------------------------------------------------
     def _point(self, u) -> tuple[np.ndarray, bytes]:
@@ -245,173 +275,110 @@ class TorchFunction:
             self.stats["vjps"] += 1
         return out.reshape(*lead, self.n_in)
 
+    # -- host callbacks for jax.pure_callback: exceptions become NaN outputs + a status code -----
+    def _guard(self, code: int, where: str, compute: Callable, shapes: tuple, dtype) -> tuple:
+        dtype = np.dtype(dtype)
+        try:
+            outs = tuple(np.asarray(o, dtype=dtype).reshape(s) for o, s in zip(compute(), shapes))
+            return (*outs, np.asarray(STATUS_OK, dtype=np.int32))
+        except Exception as exc:  # noqa: BLE001 - reported through the status, see check_status
+            self.stats["errors"] = self.stats.get("errors", 0) + 1
+            if len(self.errors) < _MAX_ERRORS:
+                self.errors.append(f"{where}: {type(exc).__name__}: {exc}")
+            return (*(np.full(s, np.nan, dtype=dtype) for s in shapes), np.asarray(code, dtype=np.int32))
+
+    def host_value(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """u (P,) -> (f(u) (N,), status ()), in u's dtype."""
+        return self._guard(STATUS_VALUE_FAILED, "value", lambda: (self.value(u),), ((self.n_out,),), u.dtype)
+
+    def host_value_and_jacobian(self, u) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """u (P,) -> (f(u) (N,), J(u) (N, P), status ()); a failed Jacobian leaves a good value finite."""
+        y, s_value = self.host_value(u)
+        J, s_jac = self._guard(STATUS_JACOBIAN_FAILED, "jacobian", lambda: (self.jacobian(u),),
+                               ((self.n_out, self.n_in),), u.dtype)
+        return y, J, np.asarray(s_value | s_jac, dtype=np.int32)
+
+    def host_vjp(self, u, v) -> tuple[np.ndarray, np.ndarray]:
+        """u (P,), v (N,) -> (J(u)^T v (P,), status ())."""
+        return self._guard(STATUS_VJP_FAILED, "vjp", lambda: (self.vjp(u, v),), ((self.n_in,),), u.dtype)
+
+    def check_status(self, status=STATUS_OK) -> None:
+        """Raise ``BridgeCallbackError`` (the first recorded message, and how many more) if ``status``
+        (from ``jax_function(..., with_status=True)``) is not ``STATUS_OK`` or a callback recorded an
+        error; the record is cleared either way."""
+        errors, self.errors = self.errors, []
+        code = int(np.bitwise_or.reduce(np.asarray(status, dtype=np.int64).reshape(-1), initial=STATUS_OK))
+        if code == STATUS_OK and not errors:
+            return
+        msg = errors[0] if errors else f"bridge status {code} without a recorded message"
+        if len(errors) > 1:
+            msg += f" (and {len(errors) - 1} more callback errors)"
+        raise BridgeCallbackError(msg)
+
 
 # ---------------------------------------------------------------------------------------------
-# JAX primitives
+# JAX side
 # ---------------------------------------------------------------------------------------------
 
-torch_call_p = Primitive("torch_call")
-torch_jvp_p = Primitive("torch_jvp")
-torch_vjp_p = Primitive("torch_vjp")
+_STATUS = jax.ShapeDtypeStruct((), jnp.int32)
+_NO_TANGENT = np.zeros((), dtype=jax.dtypes.float0)  # the tangent of an integer output
 
 
-def _out_dtype(aval_dtype):
-    return jnp.dtype(aval_dtype) if jnp.issubdtype(aval_dtype, jnp.floating) else jnp.float64
+def jax_function(fun: TorchFunction, mode: str = "jvp", with_status: bool = False) -> Callable:
+    """The JAX function ``u (P,) -> f(u) (N,)`` backed by ``fun`` (jit-able, vmap-able).
 
+    Args:
+        fun: the torch side; its ``errors`` collect what the callbacks caught.
+        mode: ``"jvp"``: ``jax.custom_jvp`` with tangent ``J(u) @ t`` (forward and, by JAX's own
+            transposition, reverse mode; the least-squares solvers); ``"vjp"``: ``jax.custom_vjp``
+            whose backward is one torch VJP (reverse mode only; BFGS).
+        with_status: return ``(y (N,), status int32 ())`` instead of ``y``; ``status`` is
+            ``STATUS_OK`` or the OR of the ``STATUS_*`` flags of the callbacks that failed (their
+            outputs are then NaN). Pass it to ``fun.check_status`` once the computation returned.
 
-def _call_impl(u, *, fun: TorchFunction):
-    lead = u.shape[:-1]
+    Inputs must have shape (P,) (``jax.vmap`` for batches); non-float inputs are cast to JAX's
+    default float. Outputs have the input's dtype: call under ``x64()`` for float64.
+    """
+    if mode not in ("jvp", "vjp"):
+        raise ValueError(f"mode must be 'jvp' or 'vjp', got {mode!r}")
+    P, N = fun.n_in, fun.n_out
 
-    def host(u_):
-        u_ = np.asarray(u_)
-        if u_.ndim == 1:
-            return fun.value(u_).astype(u_.dtype)
-        flat = u_.reshape(-1, fun.n_in)
-        return np.stack([fun.value(x) for x in flat]).reshape(*u_.shape[:-1], fun.n_out).astype(u_.dtype)
+    def value(u):  # (P,) -> ((N,), status)
+        return jax.pure_callback(fun.host_value, (jax.ShapeDtypeStruct((N,), u.dtype), _STATUS), u,
+                                 vmap_method="sequential")
 
-    return jax.pure_callback(host, jax.ShapeDtypeStruct((*lead, fun.n_out), _out_dtype(u.dtype)), u,
-                             vmap_method="sequential")
+    if mode == "jvp":
+        core = jax.custom_jvp(value)
 
+        @core.defjvp
+        def _jvp(primals, tangents):
+            (u,), (t,) = primals, tangents
+            y, J, status = jax.pure_callback(
+                fun.host_value_and_jacobian,
+                (jax.ShapeDtypeStruct((N,), u.dtype), jax.ShapeDtypeStruct((N, P), u.dtype), _STATUS), u,
+                vmap_method="sequential")
+            return (y, status), (J @ t, _NO_TANGENT)  # linear in t: JAX transposes it to J^T @ ct
+    else:
+        core = jax.custom_vjp(value)
 
-def _jvp_impl(u, t, *, fun: TorchFunction):
-    def host(u_, t_):
-        return fun.jvp(np.asarray(u_), np.asarray(t_)).astype(np.asarray(t_).dtype)
+        def _fwd(u):
+            return value(u), u
 
-    return jax.pure_callback(host, jax.ShapeDtypeStruct((*t.shape[:-1], fun.n_out), _out_dtype(t.dtype)), u, t,
-                             vmap_method="sequential")
+        def _bwd(u, ct):
+            v, _ = ct  # the status output's cotangent (float0) carries nothing
+            g, _ = jax.pure_callback(fun.host_vjp, (jax.ShapeDtypeStruct((P,), u.dtype), _STATUS), u,
+                                     v.astype(u.dtype), vmap_method="sequential")
+            return (g,)  # NaN on failure; the message is in fun.errors
 
-
-def _vjp_impl(u, v, *, fun: TorchFunction):
-    def host(u_, v_):
-        return fun.vjp(np.asarray(u_), np.asarray(v_)).astype(np.asarray(v_).dtype)
-
-    return jax.pure_callback(host, jax.ShapeDtypeStruct((*v.shape[:-1], fun.n_in), _out_dtype(v.dtype)), u, v,
-                             vmap_method="sequential")
-
-
-def _check_u(u, fun: TorchFunction):
-    if u.shape[-1] != fun.n_in:
-        raise TypeError(f"torch function expects inputs of size {fun.n_in}, got shape {u.shape}")
-
-
-def _call_abstract(u, *, fun):
-    _check_u(u, fun)
-    return jax.core.ShapedArray((*u.shape[:-1], fun.n_out), _out_dtype(u.dtype))
-
-
-def _jvp_abstract(u, t, *, fun):
-    _check_u(u, fun)
-    if t.shape[-1] != fun.n_in:
-        raise TypeError(f"tangent must end in {fun.n_in}, got {t.shape}")
-    return jax.core.ShapedArray((*t.shape[:-1], fun.n_out), _out_dtype(t.dtype))
-
-
-def _vjp_abstract(u, v, *, fun):
-    _check_u(u, fun)
-    if v.shape[-1] != fun.n_out:
-        raise TypeError(f"cotangent must end in {fun.n_out}, got {v.shape}")
-    return jax.core.ShapedArray((*v.shape[:-1], fun.n_in), _out_dtype(v.dtype))
-
-
-for _p, _impl, _abs in ((torch_call_p, _call_impl, _call_abstract), (torch_jvp_p, _jvp_impl, _jvp_abstract),
-                        (torch_vjp_p, _vjp_impl, _vjp_abstract)):
-    _p.def_impl(_impl)
-    _p.def_abstract_eval(_abs)
-    mlir.register_lowering(_p, mlir.lower_fun(_impl, multiple_results=False))
-
-
-def _zero_like_out(aval):
-    return ad.Zero(aval.to_tangent_aval()) if hasattr(aval, "to_tangent_aval") else ad.Zero(aval)
-
-
-# forward mode: d f(u)[t] = J(u) t
-def _call_jvp(primals, tangents, *, fun):
-    (u,), (t,) = primals, tangents
-    y = torch_call_p.bind(u, fun=fun)
-    if type(t) is ad.Zero:
-        return y, ad.Zero.from_primal_value(y)
-    if u.ndim != 1:
-        # batched points: fall back to a python-level map (rare: only vmap over points)
-        raise NotImplementedError("JVP of a torch function at a batch of points; vmap over tangents instead")
-    return y, torch_jvp_p.bind(u, t, fun=fun)
-
-
-ad.primitive_jvps[torch_call_p] = _call_jvp
-
-
-def _linear_jvp(prim):
-    def rule(primals, tangents, *, fun):
-        u, x = primals
-        du, dx = tangents
-        if type(du) is not ad.Zero:
-            raise NotImplementedError("second derivatives of a torch function are not available through the bridge")
-        out = prim.bind(u, x, fun=fun)
-        if type(dx) is ad.Zero:
-            return out, ad.Zero.from_primal_value(out)
-        return out, prim.bind(u, dx, fun=fun)
-
-    return rule
-
-
-ad.primitive_jvps[torch_jvp_p] = _linear_jvp(torch_jvp_p)
-ad.primitive_jvps[torch_vjp_p] = _linear_jvp(torch_vjp_p)
-
-
-# reverse mode: transposes
-def _jvp_transpose(ct, u, t, *, fun):
-    if ad.is_undefined_primal(u):
-        raise NotImplementedError("the bridge's JVP is linear in the tangent only")
-    if type(ct) is ad.Zero:
-        return None, ad.Zero(t.aval)
-    return None, torch_vjp_p.bind(u, ct, fun=fun)
-
-
-def _vjp_transpose(ct, u, v, *, fun):
-    if ad.is_undefined_primal(u):
-        raise NotImplementedError("the bridge's VJP is linear in the cotangent only")
-    if type(ct) is ad.Zero:
-        return None, ad.Zero(v.aval)
-    return None, torch_jvp_p.bind(u, ct, fun=fun)
-
-
-ad.primitive_transposes[torch_jvp_p] = _jvp_transpose
-ad.primitive_transposes[torch_vjp_p] = _vjp_transpose
-
-
-# vmap: a batch of tangents / cotangents is one host call; a batch of points is evaluated in turn
-def _call_batch(args, dims, *, fun):
-    (u,), (d,) = args, dims
-    u = jnp.moveaxis(u, d, 0)
-    return torch_call_p.bind(u, fun=fun), 0
-
-
-def _linear_batch(prim):
-    def rule(args, dims, *, fun):
-        u, x = args
-        du, dx = dims
-        if du is not None:
-            # different points per batch element: evaluate one at a time
-            u = jnp.moveaxis(u, du, 0)
-            x = jnp.moveaxis(x, dx, 0) if dx is not None else jnp.broadcast_to(x, (u.shape[0], *x.shape))
-            outs = [prim.bind(u[i], x[i], fun=fun) for i in range(u.shape[0])]
-            return jnp.stack(outs), 0
-        x = jnp.moveaxis(x, dx, 0)
-        return prim.bind(u, x, fun=fun), 0
-
-    return rule
-
-
-batching.primitive_batchers[torch_call_p] = _call_batch
-batching.primitive_batchers[torch_jvp_p] = _linear_batch(torch_jvp_p)
-batching.primitive_batchers[torch_vjp_p] = _linear_batch(torch_vjp_p)
-
-
-def jax_function(fun: TorchFunction) -> Callable:
-    """The JAX function ``u (P,) -> f(u) (N,)`` backed by ``fun``, differentiable in forward and
-    reverse mode, jit-able and vmap-able over tangents."""
+        core.defvjp(_fwd, _bwd)
 
     def f(u):
         u = jnp.asarray(u)
-        return torch_call_p.bind(u, fun=fun)
+        if not jnp.issubdtype(u.dtype, jnp.floating):
+            u = u.astype(jnp.result_type(float))
+        if u.shape != (P,):
+            raise TypeError(f"torch function expects inputs of shape ({P},), got {u.shape} (jax.vmap for batches)")
+        y, status = core(u)
+        return (y, status) if with_status else y
 
     return f

@@ -6,10 +6,11 @@
 * ``bfgs``: ``optimistix.BFGS`` on the scalar loss (any loss terms; reverse-mode gradient).
 
 The least-squares solvers run with their default ``options={"jac": "fwd"}``: ``jax.linearize``
-of the residual function, whose linear part is the bridge's JVP primitive; the QR factorisation
-materialises it with one batched host call (P double-vjp JVPs in torch), the Dogleg's gradient
-``J^T r`` goes through the JVP primitive's transpose (one torch VJP). BFGS asks for
-``autodiff_mode="bwd"``: linearise + transpose = one torch reverse pass per gradient.
+of the residual function (the bridge's ``mode="jvp"``: a ``custom_jvp`` with tangent ``J @ t``),
+so each linearisation point materialises the Jacobian once (one host call, P double-vjp JVPs in
+torch) and the QR factorisation, the Dogleg's gradient ``J^T r`` (JAX's transpose of ``J @ t``)
+and the other products are matrix products. BFGS asks for ``autodiff_mode="bwd"`` on the bridge's
+``mode="vjp"`` (a ``custom_vjp``): one torch reverse pass per gradient.
 
 Before a least-squares solver starts, the bridge checks the adjoint identity <v, J t> = <J^T v, t>
 once (one JVP, one VJP): if the forward model's double backward is not exact (a custom autograd
@@ -20,6 +21,12 @@ The solvers are stepped from Python (``solver.init`` / ``step`` / ``terminate``,
 per stage with ``equinox.filter_jit``), so the fit loop can record the loss, checkpoint the
 solver state (its array leaves) and resume, exactly like the torch solvers. ``message`` is
 optimistix's own ``RESULTS`` text.
+
+float64: every JAX call here runs inside the bridge's ``x64()`` context (JAX's global setting is
+left as it was). Errors: the objective's exceptions never cross the JAX callbacks; the bridge's
+status (returned as the solver's ``aux``) and its per-solve error record are checked after each
+step, and a failure ends the step with a NaN loss and ``message = "solver error: <callback>: <the
+original exception>"``, which the fit loop reports as ``FitStatus.solver_error``.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import math
 import numpy as np
 import torch
 
-from cloudfit.fit.jax_bridge import TorchFunction, jax_function
+from cloudfit.fit.jax_bridge import BridgeCallbackError, TorchFunction, jax_function, x64
 from cloudfit.fit.torch_solvers import StageSolver
 
 import equinox as eqx  # noqa: E402
@@ -59,33 +66,38 @@ class OptimistixSolver(StageSolver):
         P = int(self.u.numel())
         if kind == "bfgs":
             self.tf = TorchFunction(lambda u: objective.loss(u).reshape(1), P, 1, dtype=torch.float64)
-            f = jax_function(self.tf)
+            f = jax_function(self.tf, mode="vjp", with_status=True)
 
-            def fn(y, args):
-                return f(y)[0], None
+            def fn(y, args):  # aux: the bridge's status, as a float (optimistix linearises its aux too)
+                out, status = f(y)
+                return out[0], status.astype(y.dtype)
 
             self.solver = optx.BFGS(rtol=options.rtol, atol=options.atol)
             self.opts = {"autodiff_mode": "bwd"}
-            f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+            f_shape = ()
         else:
             N = objective.num_residuals()
             self.tf = TorchFunction(objective.residuals, P, N, dtype=torch.float64)
-            f = jax_function(self.tf)
+            f = jax_function(self.tf, mode="jvp", with_status=True)
 
             def fn(y, args):
-                return f(y), None
+                out, status = f(y)
+                return out, status.astype(y.dtype)
 
             cls = {"lm": optx.LevenbergMarquardt, "dogleg": optx.Dogleg, "gauss_newton": optx.GaussNewton}[kind]
             self.solver = cls(rtol=options.rtol, atol=options.atol)
             self.opts = {"jac": "fwd"}
-            f_struct = jax.ShapeDtypeStruct((N,), jnp.float64)
+            f_shape = (N,)
         if kind != "bfgs":
             # forward mode goes through torch's double backward: check it is exact before trusting it
             self.tf.check_adjoint(self.u.numpy())
         self.fn = fn
-        self.y = jnp.asarray(self.u.numpy())
         self.tags = frozenset()
-        self.state = self.solver.init(fn, self.y, None, self.opts, f_struct, None, self.tags)
+        with x64():
+            self.y = jnp.asarray(self.u.numpy())
+            f_struct = jax.ShapeDtypeStruct(f_shape, jnp.float64)
+            aux_struct = jax.ShapeDtypeStruct((), jnp.float64)
+            self.state = self.solver.init(fn, self.y, None, self.opts, f_struct, aux_struct, self.tags)
         self._step = eqx.filter_jit(lambda y, st: self.solver.step(self.fn, y, None, self.opts, st, self.tags))
         self._term = eqx.filter_jit(lambda y, st: self.solver.terminate(self.fn, y, None, self.opts, st, self.tags))
         self.message = "running"
@@ -98,26 +110,38 @@ class OptimistixSolver(StageSolver):
         r = self.tf.value(u)
         return float(np.sum(r * r))
 
+    def _fail(self, text: str):
+        self.message = f"solver error: {text}"[:500]
+        self.result_name = "error"
+        return float("nan"), False
+
     def step(self):
-        done, result = self._term(self.y, self.state)
-        if bool(done):
-            self.result_name, self.message = results_message(result)
-            return self._loss_at(self.y), True
         try:
-            y, state, _ = self._step(self.y, self.state)
-        except Exception as exc:  # a torch error inside a callback
-            self.message = f"solver error: {type(exc).__name__}: {exc}"[:500]
-            self.result_name = "error"
-            return float("nan"), False
+            with x64():
+                done, result = self._term(self.y, self.state)
+                done = bool(done)
+                if not done:
+                    y, state, status = self._step(self.y, self.state)
+                    y_np = np.asarray(y)
+            if done:
+                self.result_name, self.message = results_message(result)
+                return self._loss_at(self.y), True
+            self.tf.check_status(np.asarray(status).astype(np.int64))  # raises what a callback caught
+        except BridgeCallbackError as exc:
+            return self._fail(str(exc))
+        except Exception as exc:  # noqa: BLE001 - tracing/compilation errors, never one from inside a callback
+            return self._fail(f"{type(exc).__name__}: {exc}")
         self.iteration += 1
-        y_np = np.asarray(y)
         if not np.isfinite(y_np).all():
             return float("nan"), False
         self.y, self.state = y, state
         self.u = torch.as_tensor(y_np.copy(), dtype=torch.float64)
         self.message = (f"{type(self.solver).__name__}: {self.iteration} steps taken; optimistix's termination "
                         f"test not met yet (iteration budget of the stage)")
-        loss = self._loss_at(y)
+        try:
+            loss = self._loss_at(y_np)
+        except Exception as exc:  # noqa: BLE001 - the torch objective raised outside JAX
+            return self._fail(f"value: {type(exc).__name__}: {exc}")
         if math.isfinite(loss):
             self.last_finite_u = self.u.clone()
         return loss, False
@@ -126,7 +150,8 @@ class OptimistixSolver(StageSolver):
         from cloudfit.fit.checkpoint import serialise_pytree
 
         d = super().state_dict()
-        d["jax_state"] = serialise_pytree(self.state)
+        with x64():
+            d["jax_state"] = serialise_pytree(self.state)
         d["y"] = torch.as_tensor(np.asarray(self.y, dtype=np.float64).copy())
         return d
 
@@ -134,8 +159,9 @@ class OptimistixSolver(StageSolver):
         from cloudfit.fit.checkpoint import deserialise_pytree
 
         super().load_state_dict(d)
-        self.y = jnp.asarray(np.asarray(d["y"], dtype=np.float64))
-        self.state = deserialise_pytree(d["jax_state"], self.state)
+        with x64():  # outside it the float64 leaves would be read back as float32
+            self.y = jnp.asarray(np.asarray(d["y"], dtype=np.float64))
+            self.state = deserialise_pytree(d["jax_state"], self.state)
 
 
 def make_jax_solver(name: str, objective, u0, options, n_iters) -> OptimistixSolver:
