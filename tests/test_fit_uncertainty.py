@@ -112,3 +112,20 @@ def test_a_narrow_prior_pins_g_and_is_reported_as_the_prior():
     assert wide.uncertainty["g"]["sigma"] <= wide.uncertainty["g"]["sigma_image_only"] * (1 + 1e-9)
     assert math.isfinite(wide.uncertainty["optical_thickness"]["value"])
     assert -1.0 <= wide.uncertainty["_meta"]["correlations"]["g~density_scale_log"] <= 1.0
+
+
+def test_full_model_uncertainty_uses_exact_jacobians():
+    """With discrete ordinates in the last stage the posterior's Jacobian is by double-vjp JVPs (the
+    ordinates solve's backward is differentiable), with the solve tightened so that the adjoint
+    check <v, J t> = <J^T v, t> holds to 1e-6; before, the check failed (2e-4 at the fit's GMRES
+    tolerance) and the Jacobian fell back to central differences of an iterative solve."""
+    from cloudfit.fit import FitOptions, fit, random_cloud_scene, render_scene_target
+
+    sd = random_cloud_scene(2, n_balls=4, size=24, resolution=20, multiple_scattering="discrete_ordinates")
+    sd["medium"].update(albedo=0.9995, g=0.85)
+    sd["render"].update(sky_elements=6, ordinates_n=2)
+    res = fit(render_scene_target(sd), FitOptions(iters=[4, 4], levels=1, time_limit_s=0), progress=False)
+    meta = res.uncertainty["_meta"]
+    assert meta["jacobian_method"] == "double-vjp JVPs (exact)", meta["jacobian_method"]
+    assert meta["bridge_stats"]["adjoint_check"] < 1e-6
+    assert 0 < res.uncertainty["g"]["sigma"] < 0.051  # the image adds to the N(0.85, 0.05) prior

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-
 import math
 import time
 from pathlib import Path
@@ -385,7 +384,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         views = [Objective(m, params, state, lv[stage_level(stage)], options.loss, stage_resolution(stage),
                            options.reg_weight if i == 0 else 0.0, u_prior if i == 0 else None, options.log_eps,
                            priors=priors if i == 0 else None, prior_weight=prior_weight if i == 0 else 0.0)
-                 for i, (m, lv) in enumerate(zip(models, levels_views))]
+                 for i, (m, lv) in enumerate(zip(models, levels_views, strict=True))]
         return views[0] if len(views) == 1 else MultiViewObjective(views)
 
     def set_settings(settings):
@@ -431,7 +430,8 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         init_info["priors"] = [p.to_json() for p in priors]
         info.update(init_info)
         structure.append(dict(stage=-1, action="init", balls=state.num_balls,
-                              criterion=f"disc packing of the cloud mask's distance transform to {options.init_coverage:.0%} coverage"))
+                              criterion="disc packing of the cloud mask's distance transform to "
+                                        f"{options.init_coverage:.0%} coverage"))
         if state.num_balls == 0:
             res = FitResult(FitStatus.no_cloud, FitStatus.no_cloud.message + " (no disc of the minimum radius fits)",
                             options.solver, info=info)
@@ -517,7 +517,8 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
                 bar.update(1, loss=f"{loss:.3e}", stage=stage, balls=state.num_balls)
                 if loss > options.divergence_factor * stage_loss0:
                     status = FitStatus.diverged
-                    message = f"{status.message} (loss {loss:.3g} > {options.divergence_factor:g} x {stage_loss0:.3g}, stage {stage}, iteration {it + 1})"
+                    message = (f"{status.message} (loss {loss:.3g} > {options.divergence_factor:g} x {stage_loss0:.3g}, "
+                               f"stage {stage}, iteration {it + 1})")
                     solver.u = solver.last_finite_u
                     stop = True
                     break
@@ -555,9 +556,10 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
             if stage < n_stages - 1:
                 if options.prune or options.grow:
                     state = structure_round(state, model, levels_data[level],
-                                            lambda s, st=stage: objective_for(s, FitParameters.for_state(free, s, **param_kw), st),
+                                            lambda s, st=stage: objective_for(
+                                                s, FitParameters.for_state(free, s, **param_kw), st),
                                             options, target, structure, stage,
-                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets)])
+                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)])
                 checkpoint(stage + 1, 0, state, None, None, None, None)
                 if stop_after is not None and global_it >= stop_after:
                     bar.close()
@@ -585,7 +587,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
 
     view_images, view_metrics, final_loss = [], [], 0.0
     with torch.no_grad():
-        for vt, vobj in zip(targets, objective_views(final_obj)):
+        for vt, vobj in zip(targets, objective_views(final_obj), strict=True):
             img, alpha = vobj.image(u_star)
             final_loss += float(vobj.loss_fn.total(img))
             vi, va = img.double().numpy(), alpha.double().numpy()
@@ -602,7 +604,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
                        cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
                        ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
-        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics)]
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics, strict=True)]
     if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
             and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
         message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"
@@ -612,10 +614,16 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         status = FitStatus.poor_fit
     unc = {}
     if options.uncertainty and math.isfinite(final_loss):
+        # the Jacobian by double-vjp JVPs is exact only to the tolerance of the iterative solves inside
+        # the model (the ordinates' GMRES at 1e-3 gave <v, J t> vs <J^T v, t> 2e-4 apart, and central
+        # differences of a solve at that tolerance are worse): solve tightly for these few columns
+        set_settings(dataclasses.replace(final_settings, ordinates_tol=min(final_settings.ordinates_tol, 1e-7)))
         try:
             unc = uncertainties(final_obj, u_star, options.uncertainty_params, options.noise_block_px)
         except Exception as exc:  # report, never crash at the end of a fit
             unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
+        finally:
+            set_settings(final_settings)
     if target.truth is not None:
         metrics["g_error"] = float(state.g) - target.truth["g"]
         metrics["albedo_error"] = float(state.albedo) - target.truth["albedo"]
@@ -631,7 +639,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         from cloudfit.fit.report import write_report
 
         res.info["outputs"] = str(outdir)
-        write_report(res, target, options, outdir, model, views=list(zip(targets, models)))
+        write_report(res, target, options, outdir, model, views=list(zip(targets, models, strict=True)))
     if ckpt_path is not None:
         from cloudfit.fit.checkpoint import remove_checkpoint
 
