@@ -25,13 +25,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+from cloudfit.errors import CloudfitInputError
+from cloudfit.fit.photo_mask import photo_masks  # noqa: F401  (cloudfit.fit.targets.photo_masks)
 from forward.colour import luminance
 
-from cloudfit.errors import CloudfitInputError
+if TYPE_CHECKING:
+    from cloudfit.scene import SceneConfig
 
 IMAGE_SUFFIXES = (".exr", ".png", ".jpg", ".jpeg")
 
@@ -48,7 +52,7 @@ class Target:
     weight: np.ndarray  # (H, W) float loss weight (0 = ignored)
     kind: str  # "render" (known camera and sun) or "photo"
     path: str
-    scene_cfg: object | None = None  # cloudfit.scene.SceneConfig (camera, sun, sky, render settings)
+    scene_cfg: SceneConfig | None = None  # camera, sun, sky, render settings
     alpha: np.ndarray | None = None
     background: np.ndarray | None = None  # (H, W, 3) fixed sky behind the cloud ("image" background)
     exposure_known: bool = True
@@ -97,32 +101,6 @@ def _clean_mask(mask: np.ndarray) -> np.ndarray:
     return ndimage.binary_fill_holes(mask)
 
 
-def photo_masks(img: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
-    """(cloud, ignore, info) for a linear photo (H, W, 3)."""
-    from scipy import ndimage
-    from skimage.filters import threshold_otsu
-
-    r, b = img[..., 0], img[..., 2]
-    nbr = (b - r) / np.maximum(b + r, 1e-6)
-    lum = luminance(img)
-    try:
-        thr = float(threshold_otsu(nbr))
-    except ValueError:
-        thr = 0.2
-    thr = float(np.clip(thr, 0.05, 0.45))
-    blue = nbr > thr
-    sky_lum = float(np.median(lum[blue])) if blue.any() else float(np.median(lum))
-    dark = (lum < 0.25 * sky_lum) & ~blue
-    # ground: dark, non-blue regions touching the lower border
-    lab, n = ndimage.label(dark)
-    bottom = set(np.unique(lab[-1])) - {0}
-    ignore = np.isin(lab, list(bottom)) if bottom else np.zeros_like(dark)
-    cloud = _clean_mask(~blue & ~ignore)
-    info = dict(method="normalised blue-red ratio, Otsu", threshold=thr, sky_luminance=sky_lum,
-                ignore_fraction=float(ignore.mean()))
-    return cloud, ignore, info
-
-
 def render_mask_from_image(img: np.ndarray) -> tuple[np.ndarray, dict]:
     """Cloud mask of a render without alpha: colour distance from the border's median (the sky)."""
     border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]], 0)
@@ -141,6 +119,7 @@ def read_mask_file(path: str | Path, shape: tuple[int, int]) -> tuple[np.ndarray
     try:
         from PIL import ImageOps
 
+        im: Image.Image  # an ImageFile until exif_transpose
         with Image.open(p) as im:
             im = ImageOps.exif_transpose(im)
             size = im.size
@@ -155,7 +134,7 @@ def read_mask_file(path: str | Path, shape: tuple[int, int]) -> tuple[np.ndarray
                     raise CloudfitInputError("mask has another shape than the target", file=str(p),
                                              expected=f"{shape[1]}x{shape[0]} (or the same aspect ratio)",
                                              got=f"{size[0]}x{size[1]}", fix="make the mask from this target")
-                m = m.resize((shape[1], shape[0]), Image.NEAREST)
+                m = m.resize((shape[1], shape[0]), Image.Resampling.NEAREST)
             a = np.asarray(m)
     except CloudfitInputError:
         raise
@@ -183,7 +162,7 @@ def sky_background(img: np.ndarray, sky: np.ndarray) -> np.ndarray:
     return np.clip(out, 1e-6, None)
 
 
-def load_target(path: str | Path, scene: str | Path | object | None = None, mask: str | Path | None = None,
+def load_target(path: str | Path, scene: str | Path | SceneConfig | None = None, mask: str | Path | None = None,
                 max_size: int = 128, kind: str = "auto") -> Target:
     """Load a target image.
 
@@ -284,7 +263,8 @@ def check_photo_content(img: np.ndarray, cloud: np.ndarray, ignore: np.ndarray, 
     pixels around the cloud for its background and exposure; an orange sunset sky made 99.4 % of a
     frame 'cloud')."""
     lum = luminance(img)
-    if float(lum.max()) <= 1e-6 or float(np.percentile(lum, 99.5) - np.percentile(lum, 0.5)) <= 1e-3 * max(float(lum.max()), 1e-12):
+    if (float(lum.max()) <= 1e-6
+            or float(np.percentile(lum, 99.5) - np.percentile(lum, 0.5)) <= 1e-3 * max(float(lum.max()), 1e-12)):
         raise CloudfitInputError("the photo is blank (all pixels black or the same value): there is no cloud to fit",
                                  file=path, expected="a photo with a cloud against sky",
                                  got=f"luminance {float(lum.min()):.3g}-{float(lum.max()):.3g}")
@@ -311,7 +291,8 @@ def random_cloud_scene(seed: int, n_balls: int | None = None, size: int = 128, r
     seen by the cumulus preset's camera (6 km away, 30 deg field of view)."""
     rng = np.random.default_rng(seed)
     n = int(n_balls if n_balls is not None else rng.integers(5, 21))
-    balls = [dict(centre=[0.0, 0.0, 1.5], radius=float(rng.uniform(0.4, 0.55)), density=float(rng.uniform(0.7, 1.0)))]
+    balls: list[dict[str, Any]] = [
+        dict(centre=[0.0, 0.0, 1.5], radius=float(rng.uniform(0.4, 0.55)), density=float(rng.uniform(0.7, 1.0)))]
     while len(balls) < n:
         parent = balls[int(rng.integers(len(balls)))]
         r = float(rng.uniform(0.18, 0.42)) * (parent["radius"] / 0.5) ** 0.3
