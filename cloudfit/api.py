@@ -118,7 +118,9 @@ def render(scene: Scene | str | Path, *, device: str | torch.device | None = Non
     vdtype, vdev = st.density.values.dtype, st.density.values.device
 
     def as_t(x):
-        return x.to(dtype=vdtype, device=vdev) if isinstance(x, torch.Tensor) else torch.tensor(float(x), dtype=vdtype, device=vdev)
+        if isinstance(x, torch.Tensor):
+            return x.to(dtype=vdtype, device=vdev)
+        return torch.tensor(float(x), dtype=vdtype, device=vdev)
 
     medium = st.medium
     if g is not None or albedo is not None or extinction_scale is not None:

@@ -42,11 +42,10 @@ def cmd_render(args) -> int:
     import torch
 
     from cloudfit.imageio import auto_exposure, check_writable, write_exr, write_png_preview
+    from cloudfit.logs import progress_bar
     from cloudfit.presets import preset
     from cloudfit.scene import build_scene, load_scene, parse_scene
     from forward.render import render
-
-    from cloudfit.logs import progress_bar
 
     timings: dict[str, float] = {}
     if args.threads is not None:
@@ -117,11 +116,11 @@ def _apply_override(cfg, text: str):
 
 
 def cmd_sky(args) -> int:
-    from cloudfit.imageio import check_writable
-    from cloudfit.sky_export import export_sky
-
     import math
     from pathlib import Path
+
+    from cloudfit.imageio import check_writable
+    from cloudfit.sky_export import export_sky
 
     if Path(args.output).suffix.lower() != ".exr":
         raise CloudfitInputError("output must be an .exr file (the PNG preview is written next to it)",
@@ -185,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
         "Differentiable cloud rendering and fitting after Nishita, Dobashi & Nakamae (SIGGRAPH 1996). "
         "World units are km, extinction km^-1, +z up; see docs/scene-format.md."))
     p.add_argument("--version", action="version", version=f"cloudfit {_version()}")
-    p.epilog = "exit codes: 0 done, 2 bad input or refused request (one line on stderr), 3 fit ended poor_fit or failed, 130 interrupted"
+    p.epilog = ("exit codes: 0 done, 2 bad input or refused request (one line on stderr), 3 fit ended poor_fit or failed, "
+                "130 interrupted")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser("render", help="render a scene to linear EXR (+ sRGB PNG preview)",
@@ -196,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preset", choices=["cumulus", "fractal_cumulus"], help="render a built-in scene instead of a file")
     r.add_argument("-o", "--output", default="render.exr", help="output .exr path (default: render.exr)")
     r.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override a scene key, value in TOML syntax (repeatable), e.g. --set render.multiple_scattering='\"auto\"'")
+                   help="override a scene key, value in TOML syntax (repeatable), "
+                        "e.g. --set render.multiple_scattering='\"auto\"'")
     r.add_argument("--view", type=int, default=0, metavar="N",
                    help="with one [[camera]] table per view: render view N (0-based; default 0)")
     r.add_argument("--threads", type=int, default=None,

@@ -24,7 +24,10 @@ def spec(kind: str, default: Any = MISSING, *, min: float | None = None, max: fl
     if default is MISSING:
         return dataclasses.field(metadata=meta)
     if isinstance(default, (list, dict)):
-        return dataclasses.field(default_factory=lambda d=default: list(d) if isinstance(d, list) else dict(d), metadata=meta)
+        def copy_default(d: Any = default) -> Any:  # a fresh list / dict per instance
+            return list(d) if isinstance(d, list) else dict(d)
+
+        return dataclasses.field(default_factory=copy_default, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 

@@ -31,12 +31,15 @@ import os
 import pathlib
 import struct
 import tomllib
-from typing import Any, Callable, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, cast
 
 import numpy as np
 
 from cloudfit.errors import CloudfitInputError
 from cloudfit.modelling import Metaballs, ModellingError
+
+if TYPE_CHECKING:
+    from forward.grid import Shape3, Vec3
 
 __all__ = [
     "GridData",
@@ -74,7 +77,7 @@ class GridData(NamedTuple):
     def spec(self):
         from forward.grid import GridSpec
 
-        return GridSpec(self.lower, self.upper, tuple(int(n) for n in self.values.shape[:3]))
+        return GridSpec(self.lower, self.upper, cast("Shape3", tuple(int(n) for n in self.values.shape[:3])))
 
     def to_density_grid(self, dtype=None, device=None):
         """As a ``forward.grid.DensityGrid`` (single-channel grids only)."""
@@ -118,7 +121,7 @@ def check_output_path(path: str | os.PathLike, what: str = "output", create_pare
     return p
 
 
-def _atomic_write(path: str | os.PathLike, what: str, write: Callable[[io.BufferedWriter], None]) -> pathlib.Path:
+def _atomic_write(path: str | os.PathLike, what: str, write: Callable[[io.BufferedWriter], object]) -> pathlib.Path:
     from cloudfit.fsutil import atomic_path
 
     p = check_output_path(path, what)
@@ -174,8 +177,8 @@ def _check_values(values: Any, file: str | None, key: str = "density", channels:
     return a
 
 
-def _check_bounds(lower: Any, upper: Any, file: str | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    out = []
+def _check_bounds(lower: Any, upper: Any, file: str | None) -> tuple[Vec3, Vec3]:
+    out: list[Vec3] = []
     for key, v in (("lower", lower), ("upper", upper)):
         if v is None:
             raise GridFormatError("missing grid bounds", file=file, key=key, expected="3 numbers (km)", got=None,
@@ -184,9 +187,9 @@ def _check_bounds(lower: Any, upper: Any, file: str | None) -> tuple[tuple[float
         if a.shape != (3,) or not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
             raise GridFormatError("bad grid bound", file=file, key=key, expected="3 finite numbers (km)",
                                   got=a.tolist() if a.size < 10 else f"shape {a.shape}")
-        out.append(tuple(float(x) for x in a))
+        out.append(cast("Vec3", tuple(float(x) for x in a)))  # a.shape == (3,)
     lo, hi = out
-    if not all(h > l for l, h in zip(lo, hi)):
+    if not all(h > l for l, h in zip(lo, hi, strict=True)):
         raise GridFormatError("empty box", file=file, key="upper", expected=f"every component above lower {list(lo)}",
                               got=list(hi), fix="swap or fix the bounds")
     return lo, hi
@@ -224,7 +227,7 @@ def save_metaballs(path: str | os.PathLike, balls: Any) -> pathlib.Path:
         import tomli_w
 
         doc = {"metaballs": [{"centre": [float(x) for x in c], "radius": float(r), "density": float(d)}
-                             for c, r, d in zip(b.centres, b.radii, b.densities)]}
+                             for c, r, d in zip(b.centres, b.radii, b.densities, strict=True)]}
         data = tomli_w.dumps(doc).encode("utf-8")
         return _atomic_write(p, "metaballs", lambda f: f.write(data))
     raise GridFormatError("unknown metaballs format", file=str(p), expected="a .npz or .toml path", got=p.suffix or "(none)",
@@ -362,7 +365,8 @@ def load_density_grid(path: str | os.PathLike, lower: Any = None, upper: Any = N
             for key in ("density", "lower", "upper"):
                 if key not in z.files:
                     raise GridFormatError("missing array", file=str(p), key=key,
-                                          expected="keys density (nx, ny, nz), lower (3,), upper (3,)", got=f"keys {sorted(z.files)}")
+                                          expected="keys density (nx, ny, nz), lower (3,), upper (3,)",
+                                          got=f"keys {sorted(z.files)}")
             values, lo, hi = z["density"], z["lower"], z["upper"]
         values = _check_values(values, str(p))
         data = GridData(values, *_check_bounds(lo, hi, str(p)))
@@ -385,12 +389,13 @@ def load_density_grid(path: str | os.PathLike, lower: Any = None, upper: Any = N
 
         data = read_netcdf(p)
     else:
-        raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy, .vol or .nc file", got=p.suffix or "(none)")
+        raise GridFormatError("unknown grid format", file=str(p), expected="a .npz, .npy, .vol or .nc file",
+                              got=p.suffix or "(none)")
     if lower is not None or upper is not None:
         lo, hi = _check_bounds(lower if lower is not None else data.lower, upper if upper is not None else data.upper, str(p))
         tol = 1e-6 if suffix in (".vol", ".nc") else 0.0
         for key, given, stored in (("lower", lo, data.lower), ("upper", hi, data.upper)):
-            if any(abs(a - b) > tol * max(1.0, abs(b)) for a, b in zip(given, stored)):
+            if any(abs(a - b) > tol * max(1.0, abs(b)) for a, b in zip(given, stored, strict=True)):
                 raise GridFormatError("bounds disagree with the file", file=str(p), key=key,
                                       expected=f"the stored {list(stored)}", got=list(given),
                                       fix="drop grid_lower/grid_upper for files that carry their bounds")
@@ -414,7 +419,8 @@ def write_mitsuba_vol(path: str | os.PathLike, values: Any, lower: Any = None, u
         a = a[..., None]
     nx, ny, nz, nc = a.shape
     if max(nx, ny, nz, nc) > 2**31 - 1:
-        raise GridFormatError("grid too large for int32 sizes", file=str(p), key="density", expected="< 2^31 per axis", got=a.shape)
+        raise GridFormatError("grid too large for int32 sizes", file=str(p), key="density", expected="< 2^31 per axis",
+                              got=a.shape)
     f32 = a.astype("<f4")
     if not np.all(np.isfinite(f32)):
         raise GridFormatError("values overflow float32", file=str(p), key="density", expected="|value| < 3.4e38",
@@ -441,7 +447,7 @@ def read_mitsuba_vol(path: str | os.PathLike) -> GridData:
     if magic != b"VOL":
         raise GridFormatError("not a Mitsuba volume", file=f, key="magic", expected="b'VOL'", got=magic)
     if version != 3:
-        raise GridFormatError("unsupported version", file=f, key="version", expected=3, got=version)
+        raise GridFormatError("unsupported version", file=f, key="version", expected="3", got=version)
     if encoding != 1:
         raise GridFormatError("unsupported encoding", file=f, key="encoding", expected="1 (float32)", got=encoding)
     if min(nx, ny, nz, nc) < 1:
@@ -492,9 +498,10 @@ def write_openvdb(path: str | os.PathLike, values: Any, lower: Any = None, upper
     p = pathlib.Path(path)
     a = _check_values(values, str(p)).astype(np.float32)
     lo, hi = _check_bounds(lower, upper, str(p))
-    h = [(u - l) / n for l, u, n in zip(lo, hi, a.shape)]
+    h = [(u - l) / n for l, u, n in zip(lo, hi, a.shape, strict=True)]
     if not all(math.isclose(x, h[0], rel_tol=1e-6) for x in h):
-        raise GridFormatError("OpenVDB needs cubic voxels", file=str(p), key="spacing", expected="equal spacing on x, y, z", got=h)
+        raise GridFormatError("OpenVDB needs cubic voxels", file=str(p), key="spacing", expected="equal spacing on x, y, z",
+                              got=h)
     grid = vdb.FloatGrid()
     grid.copyFromArray(a)
     grid.name = grid_name

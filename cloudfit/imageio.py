@@ -170,6 +170,7 @@ def read_image_linear(path: str | os.PathLike, min_size: int | None = None) -> n
     if not p.is_file():
         raise CloudfitInputError("image file not found", file=str(p))
     try:
+        im: Image.Image  # an ImageFile until exif_transpose
         with Image.open(p) as im:
             if min_size is not None and im.format == "JPEG":
                 w, h = im.size

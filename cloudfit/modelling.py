@@ -22,7 +22,7 @@ import difflib
 import math
 import numbers
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -180,24 +180,25 @@ class GrowthConfig:
     levels: int = field(default=3, metadata=_num("levels", 0, 12, integer=True, doc="growth levels after the base balls"))
     n_balls: int | None = field(default=None, metadata=_num("n_balls", 1, 100_000, integer=True, optional=True,
                                                             doc="total ball count (base + spawned); None: use children_per_km2"))
-    children_per_km2: float = field(default=60.0, metadata=_num("children_per_km2", 0, None, unit="km^-2",
-                                                                doc="new balls per km^2 of weighted surface, when n_balls is None"))
+    children_per_km2: float = field(default=60.0, metadata=_num(
+        "children_per_km2", 0, None, unit="km^-2", doc="new balls per km^2 of weighted surface, when n_balls is None"))
     level_growth: float = field(default=2.0, metadata=_num("level_growth", 0, None, lo_open=True,
                                                            doc="ratio of new balls at level l+1 to level l (with n_balls)"))
-    radius_ratio: float = field(default=0.5, metadata=_num("radius_ratio", 0, 1, lo_open=True,
-                                                           doc="child radius scale at level l = mean base radius x radius_ratio^l"))
+    radius_ratio: float = field(default=0.5, metadata=_num(
+        "radius_ratio", 0, 1, lo_open=True, doc="child radius scale at level l = mean base radius x radius_ratio^l"))
     radius_jitter: float = field(default=0.3, metadata=_num("radius_jitter", 0, 0.95,
                                                             doc="radius drawn uniformly in scale x [1-j, 1+j]"))
-    radius_shrink: float = field(default=0.5, metadata=_num("radius_shrink", 0, 0.95,
-                                                            doc="radius x (1 - radius_shrink x d/d_max), d = normalised distance from the cloud centre"))
+    radius_shrink: float = field(default=0.5, metadata=_num(
+        "radius_shrink", 0, 0.95, doc="radius x (1 - radius_shrink x d/d_max), d = normalised distance from the cloud centre"))
     density_ratio: float = field(default=0.85, metadata=_num("density_ratio", 0, 2, lo_open=True,
                                                              doc="child centre density = mean base density x density_ratio^l"))
     density_jitter: float = field(default=0.1, metadata=_num("density_jitter", 0, 0.95,
                                                              doc="density drawn uniformly in x [1-j, 1+j]"))
-    normal_offset: float = field(default=0.2, metadata=_num("normal_offset", -1, 1,
-                                                            doc="child centre moved along the outward normal by U(o-0.25, o+0.25) x its radius"))
-    flat_bottom: float = field(default=0.8, metadata=_num("flat_bottom", 0, 1,
-                                                          doc="0: spawn everywhere; 1: no spawning on downward triangles or below base_height, children lifted onto the base"))
+    normal_offset: float = field(default=0.2, metadata=_num(
+        "normal_offset", -1, 1, doc="child centre moved along the outward normal by U(o-0.25, o+0.25) x its radius"))
+    flat_bottom: float = field(default=0.8, metadata=_num(
+        "flat_bottom", 0, 1,
+        doc="0: spawn everywhere; 1: no spawning on downward triangles or below base_height, children lifted onto the base"))
     base_height: float = field(default=1.0, metadata=_num("base_height", None, None, unit="km", doc="cloud base altitude"))
     upward_bias: float = field(default=1.0, metadata=_num("upward_bias", 0, None,
                                                           doc="triangle weight x (1 + upward_bias x max(n_z, 0)): grow upward"))
@@ -409,15 +410,15 @@ def _spawn(balls: Metaballs, base: Metaballs, level: int, n_new: int | None, cfg
     reach = iso_radius_fraction(min(cfg.iso_level, 0.99)) * radii
     lift = (rng.random(n_new) < cfg.flat_bottom) & (centres[:, 2] - reach < cfg.base_height)
     centres[lift, 2] = cfg.base_height + reach[lift]
-    dens = float(base.densities.mean()) * cfg.density_ratio**level
-    dens = dens * rng.uniform(1.0 - cfg.density_jitter, 1.0 + cfg.density_jitter, n_new)
+    dens_scale = float(base.densities.mean()) * cfg.density_ratio**level
+    dens = dens_scale * rng.uniform(1.0 - cfg.density_jitter, 1.0 + cfg.density_jitter, n_new)
     return Metaballs(centres, radii, dens)
 
 
 def _grow_with_rng(base: Metaballs, cfg: GrowthConfig, rng: np.random.Generator, what: str) -> list[Metaballs]:
     if len(base) == 0:
         _fail("base balls", "at least one metaball", 0, "start from a cloud type or a non-empty Metaballs")
-    counts: list[int | None]
+    counts: Sequence[int | None]
     if cfg.n_balls is not None:
         n_new = cfg.n_balls - len(base)
         if n_new < 0:

@@ -29,7 +29,8 @@ def _cumulus_balls() -> list[dict]:
         elev = rng.uniform(0.1, 1.3)
         rad = 0.75
         c = [0.9 * rad * np.cos(theta) * np.cos(elev), 0.6 * rad * np.sin(theta) * np.cos(elev), 1.45 + rad * np.sin(elev)]
-        out.append(dict(centre=[float(x) for x in c], radius=float(rng.uniform(0.15, 0.25)), density=float(rng.uniform(0.6, 1.0))))
+        out.append(dict(centre=[float(x) for x in c], radius=float(rng.uniform(0.15, 0.25)),
+                        density=float(rng.uniform(0.6, 1.0))))
     return out
 
 
@@ -55,10 +56,10 @@ def _fractal_cumulus() -> dict:
     scene = copy.deepcopy(PRESETS["cumulus"])
     scene["density"]["metaballs"] = [
         dict(centre=[float(x) for x in c], radius=float(r), density=float(d))
-        for c, r, d in zip(balls.centres, balls.radii, balls.densities)
+        for c, r, d in zip(balls.centres, balls.radii, balls.densities, strict=True)
     ]
     lo, hi = balls.bounds()
-    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
+    mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
     scene["camera"]["look_at"] = mid
     scene["camera"]["position"] = [mid[0], mid[1] - 6.0, mid[2] - 0.3]
     return scene

@@ -10,7 +10,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -18,7 +18,7 @@ import torch
 from cloudfit.config import parse_section, section_doc, spec
 from cloudfit.errors import CloudfitInputError
 from forward.camera import PinholeCamera
-from forward.grid import DensityGrid, GridSpec
+from forward.grid import DensityGrid, GridSpec, Shape3
 from forward.lights import ConstantSky, Medium, Sun, direction_from_angles
 from forward.metaballs import grid_spec_for_metaballs, ray_metaball_hull, voxelize_metaballs
 from forward.phase import PHASE_MODELS
@@ -28,8 +28,11 @@ from forward.render import FIRST_ORDER_METHODS, MULTIPLE_SCATTERING_METHODS, Ren
 @dataclass
 class DensitySection:
     metaballs: list | None = spec("list", None, doc="inline balls: [{centre = [x, y, z], radius = r, density = d}, ...]")
-    metaballs_file: str | None = spec("path", None, doc=".npz (centres, radii, densities) or .toml with [[metaballs]]; relative to the scene file")
-    grid_file: str | None = spec("path", None, doc=".npz (density, lower, upper), .npy (nx, ny, nz) with grid_lower/grid_upper, .vol (Mitsuba) or .nc (netCDF, CF coordinates in km or m; the only 3-D variable)")
+    metaballs_file: str | None = spec("path", None, doc=(
+        ".npz (centres, radii, densities) or .toml with [[metaballs]]; relative to the scene file"))
+    grid_file: str | None = spec("path", None, doc=(
+        ".npz (density, lower, upper), .npy (nx, ny, nz) with grid_lower/grid_upper, .vol (Mitsuba) or .nc (netCDF, CF "
+        "coordinates in km or m; the only 3-D variable)"))
     grid_lower: list | None = spec("vec3", None, unit="km", doc="lower corner of a .npy grid")
     grid_upper: list | None = spec("vec3", None, unit="km", doc="upper corner of a .npy grid")
     resolution: int = spec("int", 96, min=4, max=1024, doc="voxels along the longest axis when voxelising metaballs")
@@ -39,10 +42,12 @@ class DensitySection:
 
 @dataclass
 class MediumSection:
-    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, max=1e6, unit="km^-1", doc="extinction per unit density (clouds: 10-300; above 1e6 float32 renders overflow)")
+    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, max=1e6, unit="km^-1", doc=(
+        "extinction per unit density (clouds: 10-300; above 1e6 float32 renders overflow)"))
     albedo: float = spec("float", 0.99, min=0.0, max=1.0, doc="single-scattering albedo")
     phase: str = spec("str", "cornette_shanks", choices=PHASE_MODELS, doc="phase function of the cloud particles")
-    g: float = spec("float", 0.85, min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True, doc="asymmetry parameter (CS: the paper's g, not the mean cosine)")
+    g: float = spec("float", 0.85, min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True, doc=(
+        "asymmetry parameter (CS: the paper's g, not the mean cosine)"))
     rayleigh_fraction: float = spec("float", 0.05, min=0.0, max=1.0, doc="weight of the Rayleigh lobe (paper: 5 %)")
 
 
@@ -51,15 +56,20 @@ class SunSection:
     elevation_deg: float | None = spec("float", None, min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
     azimuth_deg: float | None = spec("float", None, unit="deg", doc="counter-clockwise from +x towards +y")
     direction: list | None = spec("vec3", None, doc="unit vector towards the sun (instead of elevation/azimuth)")
-    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, max=1e30, unit="radiance x sr", doc="RGB irradiance normal to the beam at the cloud (atmosphere off)")
+    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, max=1e30, unit="radiance x sr", doc=(
+        "RGB irradiance normal to the beam at the cloud (atmosphere off)"))
 
 
 @dataclass
 class SkySection:
-    model: str = spec("str", "constant", choices=("constant", "atmosphere"), doc="constant radiance, or the Rayleigh+Mie atmosphere")
-    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, max=1e30, unit="radiance", doc="constant sky radiance (model = constant)")
-    ground_radiance: list | None = spec("rgb", None, min=0.0, max=1e30, unit="radiance", doc="radiance from below the horizon (model = constant); default = radiance")
-    altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc="altitude of the scene's z = 0 above sea level (model = atmosphere)")
+    model: str = spec("str", "constant", choices=("constant", "atmosphere"), doc=(
+        "constant radiance, or the Rayleigh+Mie atmosphere"))
+    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, max=1e30, unit="radiance", doc=(
+        "constant sky radiance (model = constant)"))
+    ground_radiance: list | None = spec("rgb", None, min=0.0, max=1e30, unit="radiance", doc=(
+        "radiance from below the horizon (model = constant); default = radiance"))
+    altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc=(
+        "altitude of the scene's z = 0 above sea level (model = atmosphere)"))
     ground_albedo: float = spec("float", 0.1, min=0.0, max=1.0, doc="Lambertian ground albedo, grey (model = atmosphere)")
     sun_scale: float = spec("float", 1.0, min=0.0, doc="multiplies the atmosphere's sun and sky (model = atmosphere)")
 
@@ -78,26 +88,37 @@ class CameraSection:
 class RenderSection:
     step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
     multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
-    sky_elements: int = spec("int", 0, choices=(0, 6, 14, 18, 26), doc="K sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)")
-    sky_view_grid: int = spec("int", 16, min=1, max=64, doc="the sky light's phase towards the eye on an n x n grid of view directions interpolated per pixel (1 = the camera's central ray for every pixel, as the paper)")
+    sky_elements: int = spec("int", 0, choices=(0, 6, 14, 18, 26), doc=(
+        "K sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)"))
+    sky_view_grid: int = spec("int", 16, min=1, max=64, doc=(
+        "the sky light's phase towards the eye on an n x n grid of view directions interpolated per pixel (1 = the camera's "
+        "central ray for every pixel, as the paper)"))
     max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
     pattern_size: int = spec("int", 11, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
-    pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc="cumulative contribution ratio r of kept paths")
+    pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc=(
+        "cumulative contribution ratio r of kept paths"))
     pattern_paths: int | None = spec("int", None, min=1, doc="n1: paths drawn at random from the kept n2 (None = all)")
     pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
     ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering computed on a grid this many times coarser")
     aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
-    ordinates_n: int = spec("int", 4, min=2, max=16, doc="multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to degree n - 1, delta-M at degree n)")
-    ordinates_tol: float = spec("float", 1e-3, min=0.0, max=1.0, min_exclusive=True, doc="discrete_ordinates: relative residual of the GMRES solve")
-    first_order: str = spec("str", "exact", choices=FIRST_ORDER_METHODS, doc="single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain midpoint march (faster, 11-85 % low at sigma h 0.5-4 per voxel)")
-    sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc="first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest")
+    ordinates_n: int = spec("int", 4, min=2, max=16, doc=(
+        "multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to degree "
+        "n - 1, delta-M at degree n)"))
+    ordinates_tol: float = spec("float", 1e-3, min=0.0, max=1.0, min_exclusive=True, doc=(
+        "discrete_ordinates: relative residual of the GMRES solve"))
+    first_order: str = spec("str", "exact", choices=FIRST_ORDER_METHODS, doc=(
+        "single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain "
+        "midpoint march (faster, 11-85 % low at sigma h 0.5-4 per voxel)"))
+    sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc=(
+        "first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest"))
     dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
     device: str = spec("str", "auto", choices=("auto", "cpu", "cuda"), doc="auto = cuda when present")
 
 
 @dataclass
 class OutputSection:
-    exposure: float | None = spec("float", None, min=-60.0, max=60.0, unit="stops", doc="PNG preview exposure; default: automatic")
+    exposure: float | None = spec("float", None, min=-60.0, max=60.0, unit="stops", doc=(
+        "PNG preview exposure; default: automatic"))
     aovs: bool = spec("bool", True, doc="write alpha, depth and per-component layers into the EXR")
 
 
@@ -131,23 +152,29 @@ class SceneConfig:
             self.cameras = [self.camera]
 
     @property
+    def _views(self) -> list:
+        assert self.cameras is not None  # set by __post_init__
+        return self.cameras
+
+    @property
     def num_views(self) -> int:
-        return len(self.cameras)
+        return len(self._views)
 
     def view(self, index: int) -> "SceneConfig":
         """The same scene seen by camera ``index`` alone (a one-view SceneConfig)."""
-        if not 0 <= index < len(self.cameras):
+        cameras = self._views
+        if not 0 <= index < len(cameras):
             raise CloudfitInputError("no such view", file=self.source, key="camera",
-                                     expected=f"a view index 0..{len(self.cameras) - 1}", got=index)
-        return dataclasses.replace(self, camera=self.cameras[index], cameras=[self.cameras[index]])
+                                     expected=f"a view index 0..{len(cameras) - 1}", got=index)
+        return dataclasses.replace(self, camera=cameras[index], cameras=[cameras[index]])
 
     def to_dict(self) -> dict:
-        out = {}
+        out: dict[str, Any] = {}
         for name in SECTIONS:
             sec = dataclasses.asdict(getattr(self, name))
             out[name] = {k: v for k, v in sec.items() if v is not None}
-        if len(self.cameras) > 1:
-            out["camera"] = [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in self.cameras]
+        if len(self._views) > 1:
+            out["camera"] = [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in self._views]
         return out
 
 
@@ -214,9 +241,12 @@ def _check_ball(ball: Any, i: int, file: str | None) -> None:
             raise CloudfitInputError("missing key", file=file, key=f"{where}.{k}", fix=f"add {k} to the ball")
     from cloudfit.config import _check_value
 
-    _check_value(ball["centre"], dict(kind="vec3", min=-1e6, max=1e6, min_exclusive=False, max_exclusive=False, choices=None, unit="km"), f"{where}.centre", file)
-    _check_value(ball["radius"], dict(kind="float", min=0.0, max=1e6, min_exclusive=True, max_exclusive=False, choices=None, unit="km"), f"{where}.radius", file)
-    _check_value(ball["density"], dict(kind="float", min=0.0, max=1e6, min_exclusive=False, max_exclusive=False, choices=None, unit=""), f"{where}.density", file)
+    _check_value(ball["centre"], dict(kind="vec3", min=-1e6, max=1e6, min_exclusive=False, max_exclusive=False, choices=None,
+                                      unit="km"), f"{where}.centre", file)
+    _check_value(ball["radius"], dict(kind="float", min=0.0, max=1e6, min_exclusive=True, max_exclusive=False, choices=None,
+                                      unit="km"), f"{where}.radius", file)
+    _check_value(ball["density"], dict(kind="float", min=0.0, max=1e6, min_exclusive=False, max_exclusive=False, choices=None,
+                                       unit=""), f"{where}.density", file)
 
 
 def load_scene(path: str | Path) -> SceneConfig:
@@ -304,6 +334,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
     else:
         from cloudfit.gridio import load_density_grid
 
+        assert cfg.density.grid_file is not None  # parse_scene: metaballs, a metaballs file or a grid file
         path = cfg.base_dir / cfg.density.grid_file
         try:
             values, lower, upper = load_density_grid(path, cfg.density.grid_lower, cfg.density.grid_upper)
@@ -317,7 +348,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
             raise CloudfitInputError("negative density", file=str(path), key="density.grid_file",
                                      expected="densities >= 0", got=f"{float(values[bad]):.4g} at index {bad}",
                                      fix="clip the grid at 0 before saving")
-        gspec = GridSpec(tuple(map(float, lower)), tuple(map(float, upper)), tuple(values.shape))
+        gspec = GridSpec(lower, upper, cast(Shape3, tuple(values.shape)))  # load_density_grid's bounds are floats
         grid = DensityGrid(t(values) * cfg.density.density_scale, gspec)
 
     m = cfg.medium
@@ -327,6 +358,7 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
         sun_dir = t(s.direction)
         sun_dir = sun_dir / sun_dir.norm()
     else:
+        assert s.elevation_deg is not None and s.azimuth_deg is not None  # checked by parse_scene
         sun_dir = direction_from_angles(t(s.elevation_deg), t(math.fmod(s.azimuth_deg, 360.0)))
     sky_cfg = cfg.sky
     if sky_cfg.model == "constant":
@@ -339,7 +371,8 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
     camera = PinholeCamera(t(c.position), t(c.look_at), t(c.up), c.fov_deg, c.width, c.height)
     r = cfg.render
     settings = RenderSettings(step_voxels=r.step_voxels, multiple_scattering=r.multiple_scattering,
-                              sky_elements=r.sky_elements, sky_view_grid=r.sky_view_grid, pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
+                              sky_elements=r.sky_elements, sky_view_grid=r.sky_view_grid,
+                              pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
                               pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
                               ms_downsample=r.ms_downsample, max_order=r.max_order,
                               aerial_perspective=r.aerial_perspective, first_order=r.first_order,

@@ -122,7 +122,7 @@ def to_xarray(grid: Any, *, variable: str = "density", extinction_scale: float |
                      "extinction_scale": float(extinction_scale), "extinction_scale_units": "1/km"}
     else:
         var_attrs = {"units": "1", "long_name": "cloud density (dimensionless; extinction = extinction_scale x density)"}
-    coords = {}
+    coords: dict[str, tuple] = {}
     for i, name in enumerate(_AXES):
         n = a.shape[i]
         h = (hi[i] - lo[i]) / n
@@ -138,7 +138,7 @@ def to_xarray(grid: Any, *, variable: str = "density", extinction_scale: float |
 
 
 def _finite_nonneg(v: Any) -> bool:
-    return isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+    return bool(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -195,7 +195,7 @@ def _from_dataset(ds: Any, variable: str | None, scale: float, file: str | None)
         raise GridFormatError(f"variable '{name}' has {what} values out of {values.size}", file=file,
                               fix="fill missing cells with 0 and clip at 0 first (e.g. ds.fillna(0).clip(min=0))")
     lower, upper = [], []
-    for i, (ax, dim) in enumerate(zip(_AXES, dims)):
+    for i, dim in enumerate(dims):
         lo, hi, flip = _axis_box(ds, dim, values.shape[i], file)
         if flip:
             values = np.flip(values, axis=i)

@@ -65,9 +65,10 @@ def run_one(name: str, overrides: dict, n: int, workers: int, repeat: int = 0) -
     stages = {k: v / n for k, v in rep.stage_seconds.items()}
     row = {"scenario": name, "repeat": repeat, "width": 128, "height": 128, "resolution": cfg.cloud.resolution,
            "multiple_scattering": cfg.render.multiple_scattering.to_toml(), "workers": workers, "samples": n,
-           "wall_s": round(wall, 2), "first_sample_s": round(stamps[0] - t0, 2), "samples_per_min_wall": round(60.0 * n / wall, 1),
-           "samples_per_min_steady": round(steady, 1),
-           **{f"{k}_s_per_sample": round(stages.get(k, 0.0), 4) for k in ("grow", "voxelise", "ray_hull", "render", "encode", "commit")},
+           "wall_s": round(wall, 2), "first_sample_s": round(stamps[0] - t0, 2),
+           "samples_per_min_wall": round(60.0 * n / wall, 1), "samples_per_min_steady": round(steady, 1),
+           **{f"{k}_s_per_sample": round(stages.get(k, 0.0), 4)
+              for k in ("grow", "voxelise", "ray_hull", "render", "encode", "commit")},
            "loadavg_1min_before": round(load, 2), "cpus": os.cpu_count(), "cpu": cpu_name()}
     print(", ".join(f"{k}={v}" for k, v in row.items() if k not in ("cpu",)), flush=True)
     return row

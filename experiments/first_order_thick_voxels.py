@@ -5,9 +5,10 @@ analytic plane-parallel solution, for render.first_order = "midpoint" (the plain
 Slab 1 km thick on ``nz`` cells (one empty cell above and below), optical thickness tau, so a voxel
 holds sigma h = tau / nz. Two voxel shapes: cubic (the renderer's usual case; the sun sweep runs
 along x for a sun 60-75 deg from zenith) and flat (lateral cells 0.5 km, the sweep runs along z).
-Both 12 km wide (a sun 75 deg from zenith crosses 3.7 km sideways through the slab; narrower slabs let it in through their sides). Camera above (reflection) or below (transmission) at 20 / 50 deg from the vertical, sun 0 / 60 /
-75 deg from zenith, HG g = 0.7, albedo 0.9, float64. Error: largest |relative error| over the 5x5
-central pixels.
+Both 12 km wide (a sun 75 deg from zenith crosses 3.7 km sideways through the slab; narrower slabs
+let it in through their sides). Camera above (reflection) or below (transmission) at 20 / 50 deg
+from the vertical, sun 0 / 60 / 75 deg from zenith, HG g = 0.7, albedo 0.9, float64. Error: largest
+|relative error| over the 5x5 central pixels.
 
     python experiments/first_order_thick_voxels.py   # -> docs/data/first_order_thick_voxels.csv
 """
@@ -30,6 +31,7 @@ from forward.grid import DensityGrid, GridSpec  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.phase import phase_function  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
+
 from test_render_slab import analytic  # noqa: E402  (the analytic plane-parallel single scattering)
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "data" / "first_order_thick_voxels.csv"
@@ -58,7 +60,8 @@ def case(grid, tau, sun_zenith, view_zenith, reflect, method, step_voxels=0.5):
     _, d = cam.generate_rays()
     mu = -side * d[..., 2]
     p = phase_function((d * sun_dir).sum(-1), 0.7, "henyey_greenstein", 0.0)
-    expected = analytic(torch.tensor(tau, dtype=torch.float64), 0.9, p, torch.tensor(math.cos(sz), dtype=torch.float64), mu, reflect)
+    expected = analytic(torch.tensor(tau, dtype=torch.float64), 0.9, p, torch.tensor(math.cos(sz), dtype=torch.float64), mu,
+                        reflect)
     inner = (slice(2, 7), slice(2, 7))
     rel = ((res.radiance[..., 0] - expected) / expected)[inner]
     worst = rel.flatten()[rel.abs().flatten().argmax()]

@@ -105,8 +105,8 @@ def score(d: Path, sub: str = "fit") -> dict:
 
 
 def table(sub: str = "fit") -> None:
-    rows = [score(p.parent.parent, sub) for p in sorted(SET.glob(f"seed*/{sub}/report.json"), key=lambda p: int(p.parent.parent.name[4:]))
-            if not (p.parent / "checkpoint.pt").is_file()]
+    reports = sorted(SET.glob(f"seed*/{sub}/report.json"), key=lambda p: int(p.parent.parent.name[4:]))
+    rows = [score(p.parent.parent, sub) for p in reports if not (p.parent / "checkpoint.pt").is_file()]
     out = OUT if sub == "fit" else OUT.with_name(f"fit_acceptance_{sub[4:]}.csv")
     if not rows:
         print("no fitted targets")
@@ -126,8 +126,8 @@ def table(sub: str = "fit") -> None:
               f"{r['tau_true']:.1f} | {r['tau_fit']:.1f} +- {r['tau_sigma']:.1f}{'' if r['tau_covered'] else ' (x)'} | "
               f"{r['g_true']:.3f} | {r['g_fit']:.3f} +- {r['g_sigma']:.3f}{'' if r['g_covered'] else ' (x)'} | "
               f"{r['g_information']:.2f} | {r['log10_1ma_true']:.2f} / {r['log10_1ma_fit']:.2f} | "
-              f"{r['cloud_rel_rmse_4x4']:.1%} / {r['noise_floor_4x4']:.1%} | {r['mean_bias']:+.1%} | {r['balls']} ({r['true_balls']}) | "
-              f"{r['time_s']:.0f} |")
+              f"{r['cloud_rel_rmse_4x4']:.1%} / {r['noise_floor_4x4']:.1%} | {r['mean_bias']:+.1%} | "
+              f"{r['balls']} ({r['true_balls']}) | {r['time_s']:.0f} |")
     for name in ("tau", "g", "log10_1ma"):
         cov = np.mean([r[f"{name}_covered"] for r in rows])
         iid = np.mean([abs(r[f"{name}_fit"] - r[f"{name}_true"]) <= 2 * r[f"{name}_sigma_iid"] for r in rows])
@@ -144,9 +144,11 @@ def main() -> None:
         table(sub)
         return
     torch.set_num_threads(1)
-    seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
+    seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(
+        int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
     # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
-    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, final_ms_method="discrete_ordinates" if variant else "same",  # the table: "same"
+    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0,
+                      final_ms_method="discrete_ordinates" if variant else "same",  # the table: "same"
                       model_error=0.15 if sub == "fit_model_error" else 0.0)
     for s in seeds:
         d = SET / f"seed{s}"

@@ -46,8 +46,8 @@ def main(argv=None) -> int:
         target = render_scene_target(random_cloud_scene(seed, size=args.size, resolution=48), name=f"random{seed}")
         for name in solvers:
             iters = 5000 if name in ("adam", "lbfgs", "bfgs") else 300
-            opts = FitOptions(solver=name, final_solver=name, levels=0, iters=[iters], lr=0.03, lr_decay=0.5, prune=False, grow=False,
-                              uncertainty=False, time_limit_s=args.budget, checkpoint_every=0)
+            opts = FitOptions(solver=name, final_solver=name, levels=0, iters=[iters], lr=0.03, lr_decay=0.5, prune=False,
+                              grow=False, uncertainty=False, time_limit_s=args.budget, checkpoint_every=0)
             res = fit(target, opts, progress=False)
             curves[(seed, name)] = [(h["time_s"], h["loss"]) for h in res.history]
             best = min((h["loss"] for h in res.history), default=float("nan"))
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(seeds), figsize=(5.2 * len(seeds), 3.8), squeeze=False)
-    for ax, seed in zip(axes[0], seeds):
+    for ax, seed in zip(axes[0], seeds, strict=True):
         for name in solvers:
             c = curves.get((seed, name), [])
             if c:

@@ -30,8 +30,8 @@ import torch  # noqa: E402
 from cloudfit.fit import FitOptions, fit, random_cloud_scene, render_scene_target  # noqa: E402
 
 FIELDS = ["seed", "true_balls", "fit_balls", "image_rel_rmse", "cloud_rel_rmse", "ssim", "g_true", "g_fit", "g_error",
-          "g_sigma", "albedo_true", "albedo_fit", "albedo_sigma", "time_s", "cpu_s", "iterations", "status", "pass_rmse", "pass_g",
-          "pass"]
+          "g_sigma", "albedo_true", "albedo_fit", "albedo_sigma", "time_s", "cpu_s", "iterations", "status", "pass_rmse",
+          "pass_g", "pass"]
 
 
 def parse_seeds(text: str) -> list[int]:

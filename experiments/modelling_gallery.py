@@ -58,7 +58,7 @@ def save_panels(path: Path, panels: list[tuple[str, np.ndarray]], suptitle: str)
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 2.9), dpi=90)
     axes = np.atleast_1d(axes)
-    for ax, (title, img) in zip(axes, panels):
+    for ax, (title, img) in zip(axes, panels, strict=True):
         ax.imshow(np.clip(img, 0, 1), interpolation="nearest")
         ax.set_title(title, fontsize=8)
         ax.axis("off")

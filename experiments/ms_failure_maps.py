@@ -69,7 +69,7 @@ def scattering_angle(mu, phi):
     d0 = (math.sqrt(1 - mu0 * mu0), 0.0, -mu0)
     s = math.sqrt(max(0.0, 1 - mu * mu))
     v = (s * math.cos(phi), s * math.sin(phi), mu)
-    return math.degrees(math.acos(max(-1.0, min(1.0, sum(a * b for a, b in zip(d0, v))))))
+    return math.degrees(math.acos(max(-1.0, min(1.0, sum(a * b for a, b in zip(d0, v, strict=True))))))
 
 
 def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
@@ -97,7 +97,8 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
     out["reference_pattern"] = s1 + o2 + o3
     out["diffusion"] = s1 + out["diff"]
     out["reference_pattern+diffusion"] = s1 + o2 + o3 + b
-    out["auto"] = out["reference_pattern+diffusion"] if out["chosen"] == "reference_pattern+diffusion" else out["reference_pattern"]
+    out["auto"] = (out["reference_pattern+diffusion"] if out["chosen"] == "reference_pattern+diffusion"
+                   else out["reference_pattern"])
     return out
 
 
@@ -208,7 +209,7 @@ def tables():
         for v in views:
             r = [x for x in rows if x["sweep"] == "tau" and float(x["tau"]) == tau and x["view"] == v][0]
 
-            def pc(k):
+            def pc(k, r=r):
                 e = 100 * float(r[k])
                 return f"{e:+.0f}" if abs(e) < 1e4 else f"{e / 100:+.1e}x"
 
@@ -245,7 +246,7 @@ def plot():
     norm = BoundaryNorm([0, 0.05, 0.2, 1e9], 3)
     fig, axes = plt.subplots(2, len(METHODS), figsize=(15, 6.6), dpi=80)
     for j, m in enumerate(METHODS):
-        for k, (sweep, vals, key) in enumerate([("tau", TAUS, "tau"), (None, None, None)]):
+        for k, (sweep, vals, _key) in enumerate([("tau", TAUS, "tau"), (None, None, None)]):
             ax = axes[k, j]
             if sweep == "tau":
                 ys = [str(float(v)) for v in vals]

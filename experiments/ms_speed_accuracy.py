@@ -318,7 +318,7 @@ def stage_plot(a):
         ax.plot(x, y, markers[i % len(markers)], ls="-" if fam in ("Monte Carlo", "Mitsuba volpath") else "none",
                 label=fam, ms=7, alpha=0.85)
         if fam == "orders":
-            for r, xx, yy in zip(rr, x, y):
+            for r, xx, yy in zip(rr, x, y, strict=True):
                 ax.annotate(r["label"].split(" (")[0], (xx, yy), fontsize=7, xytext=(3, 3), textcoords="offset points")
     floor = max(float(r["mc_floor"]) for r in rows)
     ax.axhline(floor, color="grey", ls=":", lw=1, label=f"MC reference noise ({floor:.3f})")

@@ -106,8 +106,10 @@ def run(photons: int, taus, seed: int = 2024):
                                          f1=f[0], f2=f[1], f3=f[2], f4plus=f[3], f1_err=e[0], f2_err=e[1],
                                          f3_err=e[2], f4plus_err=e[3], f2_of_123=f[4], f3_of_123=f[5],
                                          r2_over_1=f[6], r3_over_1=f[7]))
-                    for name, key, err_key, tot_key in (("R_hemispherical", "reflectance_per_order", "reflectance_per_order_stderr", "reflectance"),
-                                                        ("T_hemispherical_diffuse", "transmittance_per_order", "transmittance_per_order_stderr", "transmittance")):
+                    for name, key, err_key, tot_key in (
+                            ("R_hemispherical", "reflectance_per_order", "reflectance_per_order_stderr", "reflectance"),
+                            ("T_hemispherical_diffuse", "transmittance_per_order", "transmittance_per_order_stderr",
+                             "transmittance")):
                         po_h, pe_h = r[key].tolist(), r[err_key].tolist()
                         tot, tot_e = float(r[tot_key]), float(r[tot_key + "_stderr"])
                         f, e = fractions(po_h, pe_h, tot, tot_e)
@@ -164,7 +166,8 @@ def claims(rows):
                          f"order 3 {pct(min(f3))}-{pct(max(f3))} % of all orders; of orders 1-3: "
                          f"{pct(min(g2))}-{pct(max(g2))} % and {pct(min(g3))}-{pct(max(g3))} %; ratio to order 1: "
                          f"{pct(min(r['r2_over_1'] for r in sel))}-{pct(max(r['r2_over_1'] for r in sel))} % and "
-                         f"{pct(min(r['r3_over_1'] for r in sel))}-{pct(max(r['r3_over_1'] for r in sel))} % (paper: 10-40 %, 1-3 %)")
+                         f"{pct(min(r['r3_over_1'] for r in sel))}-{pct(max(r['r3_over_1'] for r in sel))} % "
+                         "(paper: 10-40 %, 1-3 %)")
     for tau in sorted({r["tau"] for r in rows}):
         sel = [r for r in rows if r["tau"] == tau and r["quantity"] in ("R_backscatter", "R_nadir")]
         if sel:
@@ -172,11 +175,13 @@ def claims(rows):
             g3 = [r["f3_of_123"] for r in sel]
             f2 = [r["f2"] for r in sel]
             f3 = [r["f3"] for r in sel]
-            lines.append(f"Claim B, reflection (large phase angles 120-180 deg), tau {tau:g}: order 2 {pct(min(f2))}-{pct(max(f2))} %, "
+            lines.append(f"Claim B, reflection (large phase angles 120-180 deg), tau {tau:g}: "
+                         f"order 2 {pct(min(f2))}-{pct(max(f2))} %, "
                          f"order 3 {pct(min(f3))}-{pct(max(f3))} % of all; of orders 1-3: {pct(min(g2))}-{pct(max(g2))} % and "
                          f"{pct(min(g3))}-{pct(max(g3))} %; ratio to order 1: "
                          f"{pct(min(r['r2_over_1'] for r in sel))}-{pct(max(r['r2_over_1'] for r in sel))} % and "
-                         f"{pct(min(r['r3_over_1'] for r in sel))}-{pct(max(r['r3_over_1'] for r in sel))} % (paper: 40-70 %, 2-10 %)")
+                         f"{pct(min(r['r3_over_1'] for r in sel))}-{pct(max(r['r3_over_1'] for r in sel))} % "
+                         "(paper: 40-70 %, 2-10 %)")
     return lines
 
 
@@ -189,7 +194,8 @@ def write_markdown(rows, path: Path, claim_lines):
            "direction. f_n = fraction of the radiance (or hemispherical flux) carried by order n, "
            "f4+ by orders >= 4, in percent; `2/(1-3)` and `3/(1-3)` are orders 2 and 3 as fractions of "
            "the sum of orders 1-3, `2/1` and `3/1` their ratios to order 1 (both meaningless where orders 1-3 "
-           "carry almost nothing, e.g. forward transmission at tau >= 20). Monte Carlo 1-sigma errors of the fractions are in the CSV.", "",
+           "carry almost nothing, e.g. forward transmission at tau >= 20). "
+           "Monte Carlo 1-sigma errors of the fractions are in the CSV.", "",
            "## Claims", ""]
     out += [f"- {c.strip()}" for c in claim_lines]
     groups = sorted({(r["phase"], r["albedo"], r["sun_zenith_deg"]) for r in rows})

@@ -28,10 +28,25 @@ from forward.camera import PinholeCamera  # noqa: E402
 from forward.grid import slab_grid  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
+
 from test_montecarlo import disort_radiance  # noqa: E402
 
 OUT = ROOT / "docs" / "data" / "ordinates_slabs.csv"
 D = torch.float64
+
+
+def _solve_once(original, cache: dict):
+    """``original`` (the multiple-scattering source, view-independent for these methods) computed on
+    the first call only and its time kept in ``cache["t"]``; later calls (the other views) reuse it."""
+
+    def cached(*a, **k):
+        if "v" not in cache:
+            t0 = time.perf_counter()
+            cache["v"] = original(*a, **k)
+            cache["t"] = time.perf_counter() - t0
+        return cache["v"]
+
+    return cached
 
 
 def main() -> None:
@@ -50,19 +65,11 @@ def main() -> None:
             phis = [(0.0 if sd > 0 else math.pi) - math.pi for v, sd, r in views]
             ref, *_ = disort_radiance(tau, 0.99, 0.85, math.cos(s), mus, phis)
             for method, n in configs:
-                cache = {}
+                cache: dict = {}
                 original = orders.higher_order_source
-
-                def cached(*a, **k):
-                    if "v" not in cache:
-                        t0 = time.perf_counter()
-                        cache["v"] = original(*a, **k)
-                        cache["t"] = time.perf_counter() - t0
-                    return cache["v"]
-
-                orders.higher_order_source = cached
+                orders.higher_order_source = _solve_once(original, cache)
                 try:
-                    for (vz, side, refl), r in zip(views, ref):
+                    for (vz, side, refl), r in zip(views, ref, strict=True):
                         v = math.radians(vz)
                         target = torch.tensor([0.0, 0.0, 0.5], dtype=D)
                         d = torch.tensor([side * math.sin(v), 0.0, (1 if refl else -1) * math.cos(v)], dtype=D)
@@ -72,7 +79,8 @@ def main() -> None:
                         res = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam, st)
                         single = float(res.components["sun_single"][1, 1, 0])
                         total = float(res.radiance[1, 1, 0])
-                        rows.append(dict(tau=tau, sun_zenith=sun_zenith, view=f"{'R' if refl else 'T'}{vz:.0f}{'+' if side > 0 else '-'}",
+                        view = f"{'R' if refl else 'T'}{vz:.0f}{'+' if side > 0 else '-'}"
+                        rows.append(dict(tau=tau, sun_zenith=sun_zenith, view=view,
                                          method=method if n == 0 else f"ordinates n={n}", disort=r,
                                          total_error=round(total / r - 1, 4),
                                          ms_error=round((total - single) / (r - single) - 1, 4),

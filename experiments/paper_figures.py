@@ -25,7 +25,7 @@ from forward.render import render
 def scene(balls, sun_el, sun_az, cam_pos, look_at, size, fov, extinction=40.0):
     return {
         "density": {"metaballs": [dict(centre=[float(x) for x in c], radius=float(r), density=float(d))
-                                  for c, r, d in zip(balls.centres, balls.radii, balls.densities)],
+                                  for c, r, d in zip(balls.centres, balls.radii, balls.densities, strict=True)],
                     "resolution": 96},
         "medium": {"extinction_scale": extinction, "albedo": 0.99, "g": 0.85},
         "sun": {"elevation_deg": sun_el, "azimuth_deg": sun_az},
@@ -46,7 +46,7 @@ def shoot(d):
 
 
 def to_png(images, exposures, path):
-    tiles = [(linear_to_srgb(im * 2.0**e) * 255 + 0.5).astype(np.uint8) for im, e in zip(images, exposures)]
+    tiles = [(linear_to_srgb(im * 2.0**e) * 255 + 0.5).astype(np.uint8) for im, e in zip(images, exposures, strict=True)]
     Image.fromarray(np.concatenate(tiles, 1)).save(path, optimize=True)
     print("wrote", path)
 
@@ -57,7 +57,7 @@ def main():
     args = ap.parse_args()
     cu = grow_cloud("cumulus", seed=3)
     lo, hi = cu.bounds()
-    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
+    mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
     imgs, exps = [], []
     for el in (65.0, 10.0, 5.0):
         print(f"Fig. 7: sun at {el} deg")
@@ -69,7 +69,7 @@ def main():
 
     cb = grow_cloud("cumulonimbus", seed=3)
     lo, hi = cb.bounds()
-    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
+    mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
     imgs, exps = [], []
     for el, az in ((60.0, 200.0), (4.0, 180.0)):
         print(f"Fig. 8: cumulonimbus 40 km away, sun at {el} deg")

@@ -68,8 +68,8 @@ def main() -> None:
             for px in map(int, args.images.split(",")):
                 row = dict(method=method, grid=res, image=px)
                 for backward in (0, 1):
-                    proc = subprocess.run([sys.executable, "-c", CHILD, str(res), str(px), method, str(backward), args.device, str(args.threads)],
-                                          capture_output=True, text=True, check=True)
+                    cmd = [sys.executable, "-c", CHILD, str(res), str(px), method, str(backward), args.device, str(args.threads)]
+                    proc = subprocess.run(cmd, capture_output=True, text=True, check=True)
                     data = json.loads(proc.stdout.strip().splitlines()[-1])
                     key = "fwd_bwd" if backward else "fwd"
                     row[f"{key}_s"] = round(data["seconds"], 3)

@@ -64,7 +64,7 @@ def performance(repeat: int) -> None:
 
     for el in (60.0, 7.9, -4.0):
         sun = direction_from_angles(el, 30.0)
-        mn, md = timed(lambda: AtmosphereSky(sun, altitude_km=1.0, atmosphere=a), repeat)
+        mn, md = timed(lambda sun=sun: AtmosphereSky(sun, altitude_km=1.0, atmosphere=a), repeat)
         print(f"AtmosphereSky precompute, sun {el:5.1f} deg, LUT 64x64: min {mn:.3f} s, median {md:.3f} s")
     sky = AtmosphereSky(direction_from_angles(7.9, 30.0), altitude_km=1.0, atmosphere=a)
     d = torch.randn(512 * 1024, 3)
@@ -79,7 +79,7 @@ def performance(repeat: int) -> None:
     ext = torch.rand(128, 128, 128, generator=torch.Generator().manual_seed(0)) * 20.0
     for K, sun in ((6, None), (14, None), (26, None), (26, direction_from_angles(20.0, 30.0))):
         el = sky_elements(K, sun_direction=sun)
-        mn, md = timed(lambda: element_transmittances(ext, spec, el), repeat)
+        mn, md = timed(lambda el=el: element_transmittances(ext, spec, el), repeat)
         tag = f"K={K}" + (" + sun" if sun is not None else "")
         print(f"element_transmittances {tag:10s} at 128^3: min {mn:.3f} s, median {md:.3f} s")
 

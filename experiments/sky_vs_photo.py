@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     # side by side (stacked): rows from the zenith to 20 degrees below the horizon, downsampled
     step = max(1, W // args.width)
     panels = []
-    for name, img in imgs.items():
+    for img in imgs.values():
         small = img[::step, ::step]
         z = small[masks["zenith"][::step, ::step]].mean(0)
         panels.append(tone(small, z, slice(0, int(small.shape[0] * (110.0 / 180.0)))))

@@ -156,12 +156,12 @@ def rotated(extinction: torch.Tensor, spec: GridSpec, direction, max_factor: flo
     hr = min(spec.spacing)
     nvox = spec.num_voxels
     for _ in range(20):
-        shape = [int(math.ceil(float(b - a) / hr)) + 2 for a, b in zip(ulo, uhi)]
+        shape = [int(math.ceil(float(b - a) / hr)) + 2 for a, b in zip(ulo, uhi, strict=True)]
         if shape[0] * shape[1] * shape[2] <= max_factor * nvox:
             break
         hr *= 1.1
     rlo = [float(a) - hr for a in ulo]
-    rspec = GridSpec(tuple(rlo), tuple(a + n_ * hr for a, n_ in zip(rlo, shape)), tuple(shape))
+    rspec = GridSpec(tuple(rlo), tuple(a + n_ * hr for a, n_ in zip(rlo, shape, strict=True)), tuple(shape))
     u = rspec.voxel_centres(dtype=dt)  # rotated coordinates of the rotated grid's centres
     world = u @ rot  # (..., 3) world positions
     inside = ((world >= lo) & (world <= hi)).all(-1)
@@ -314,7 +314,7 @@ def interleaved_timings(methods: dict, n: int, rounds: int) -> dict[str, tuple[f
     times = {name: ([], []) for name in methods}
     for _ in range(rounds):
         for name, (fwd, bwd) in jobs.items():
-            for job, out in zip((fwd, bwd), times[name]):
+            for job, out in zip((fwd, bwd), times[name], strict=True):
                 t0 = time.perf_counter()
                 job()
                 out.append(time.perf_counter() - t0)

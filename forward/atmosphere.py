@@ -9,15 +9,16 @@ scene's ``z = 0`` is the ground, a scene point ``(x, y, z)`` sits at planet-cent
 planet's curvature for points far from the scene origin). Directions are unit vectors from the
 observer towards the sky point, the sun direction points towards the sun (``forward.lights``).
 
-Spectral units. Everything is computed per unit *TOA solar spectral irradiance* in ``num_wavelengths``
-(16) equal bands over 380..780 nm (a band's value is evaluated at its sun-weighted centroid
-wavelength, ``spectral_scheme``) and turned into linear sRGB with
+Spectral units. Everything is computed per unit *TOA solar spectral irradiance* in
+``num_wavelengths`` (16) equal bands over 380..780 nm (a band's value is evaluated at its
+sun-weighted centroid wavelength, ``spectral_scheme``) and turned into linear sRGB with
 ``forward.colour.solar_band_rgb_weights`` (the solar spectrum and the CMFs are integrated at 1 nm
 inside each band). Linear sRGB outside the gamut (the deep-red low sun) is desaturated towards its
-luminance (``forward.colour.desaturate_to_gamut``) in every RGB output. RGB units: **the TOA sun has luminance Y = 1**, i.e. one unit
-of Y is 1.33e5 lux (``forward.colour.SUN_TOA_ILLUMINANCE_LUX``) and the TOA sun's RGB is
-``forward.colour.sun_rgb_toa()`` = (1.097, 0.977, 0.939). Radiances are these units per sr. The
-``spectral=True`` outputs are absolute, W m^-2 [sr^-1] nm^-1 (factor x band-mean TOA irradiance).
+luminance (``forward.colour.desaturate_to_gamut``) in every RGB output. RGB units: **the TOA sun has
+luminance Y = 1**, i.e. one unit of Y is 1.33e5 lux (``forward.colour.SUN_TOA_ILLUMINANCE_LUX``) and
+the TOA sun's RGB is ``forward.colour.sun_rgb_toa()`` = (1.097, 0.977, 0.939). Radiances are these
+units per sr. The ``spectral=True`` outputs are absolute, W m^-2 [sr^-1] nm^-1 (factor x band-mean
+TOA irradiance).
 
 Radiative transfer (see docs/sky.md for the derivation, numbers and limits):
 
@@ -640,7 +641,7 @@ class Atmosphere:
         ms = self._ms(dtype, device)
         irr = self._irradiance_lut(dtype, device)
         a = self._ground_albedo(albedo, dtype, device)
-        parts = {"rayleigh": [], "mie": [], "iso": []}
+        parts: dict[str, list[torch.Tensor]] = {"rayleigh": [], "mie": [], "iso": []}
         n = n or self.view_samples
         chunk = max(16, budget // (n * self.num_wavelengths))
         for start in range(0, dirs.shape[0], chunk):

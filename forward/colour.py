@@ -34,8 +34,14 @@ Sources:
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING, TypeVar
 
 import torch
+
+if TYPE_CHECKING:
+    import numpy as np
+
+_RGB = TypeVar("_RGB", torch.Tensor, "np.ndarray")  # luminance keeps the array type
 
 # (wavelength nm, xbar, ybar, zbar), CIE 1931 2-deg, CVRL ciexyz31.txt, 360..830 nm every 5 nm.
 CIE1931_2DEG_5NM: tuple[tuple[float, float, float, float], ...] = (
@@ -189,7 +195,7 @@ def rgb_to_xyz(rgb: torch.Tensor) -> torch.Tensor:
     return rgb @ torch.linalg.inv(xyz_to_linear_srgb_matrix(rgb.dtype, rgb.device)).T
 
 
-def luminance(rgb: torch.Tensor) -> torch.Tensor:
+def luminance(rgb: _RGB) -> _RGB:
     """CIE Y of linear sRGB (..., 3) -> (...) (Rec. 709 / sRGB primaries, D65). The project's one
     luminance: it takes numpy arrays as well as tensors (only indexing and products are used)."""
     return rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722

@@ -8,11 +8,12 @@ Diffuse fluence phi (per unit sun irradiance) obeys
 with the similarity-scaled source Q = albedo (1 - g_m) sigma T_sun^(1 - albedo g_m) (the forward-
 peaked part of each scattering, a fraction g_m, is kept in the sun's beam, which then decays with
 sigma_tr only; g_m is the phase function's mean cosine), sigma_a = sigma (1 - albedo) and the
-transport coefficient sigma_tr = sigma (1 - albedo g_m). The forward-peaked first moment of the source
-(a -div(3 D g_m Q s) term) is left out: we measured it to blow up where the cloud is thin in
-transport optical depth (D of the order of the cloud size). Clear-air cells (optical depth per cell < 1e-3) hold phi = 0, and every face between
-cloud and clear air (or the grid's outside) carries the Marshak vacuum condition (no diffuse light
-comes back in: outgoing flux = phi / 2 at the face). The radiance source towards the camera (ray r) is then
+transport coefficient sigma_tr = sigma (1 - albedo g_m). The forward-peaked first moment of the
+source (a -div(3 D g_m Q s) term) is left out: we measured it to blow up where the cloud is thin in
+transport optical depth (D of the order of the cloud size). Clear-air cells (optical depth per cell
+< 1e-3) hold phi = 0, and every face between cloud and clear air (or the grid's outside) carries the
+Marshak vacuum condition (no diffuse light comes back in: outgoing flux = phi / 2 at the face). The
+radiance source towards the camera (ray r) is then
 
     J_ms = albedo / (4 pi) * (phi - 3 g_m F . r),   F = -D grad phi,
 
@@ -116,7 +117,7 @@ def conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
     b_norm = dot(b, b).sqrt().clamp_min(1e-30)
     it = 0
     residual = float("inf")
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (the iteration count is returned after the loop)
         Ap = _apply(ks, sigma_a, p, spacing, cloud)
         alpha = rz / dot(p, Ap).clamp_min(1e-30)
         x = x + alpha * p
@@ -185,12 +186,12 @@ def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6, info:
 
 
 def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
-    """Diffuse flux F = -D grad phi at cell centres, (..., 3, nx, ny, nz) for phi (..., nx, ny, nz): per axis the mean of the two face
-    fluxes of the discrete operator (harmonic-mean D between cloud cells, the Marshak flux phi_c / 2
-    (exactly 2 D phi_c / (4 D + h)) on faces to clear air), so that F is the flux the solve itself
-    balances. (A central difference across a cloud/clear-air face would take phi = 0 outside and
-    overestimate the escaping flux several times in the surface cells, where reflected light comes
-    from.)"""
+    """Diffuse flux F = -D grad phi at cell centres, (..., 3, nx, ny, nz) for phi (..., nx, ny, nz): per
+    axis the mean of the two face fluxes of the discrete operator (harmonic-mean D between cloud
+    cells, the Marshak flux phi_c / 2 (exactly 2 D phi_c / (4 D + h)) on faces to clear air), so
+    that F is the flux the solve itself balances. (A central difference across a cloud/clear-air
+    face would take phi = 0 outside and overestimate the escaping flux several times in the surface
+    cells, where reflected light comes from.)"""
     out = []
     phi_c = phi * cloud
     for axis, k in enumerate(_face_coeffs(D, cloud, spacing)):

@@ -32,8 +32,8 @@ Only the points and segments where it matters are refined: those whose camera + 
 optical depth is within ``RELATIVE_TAU`` of the smallest along the same ray (so transmission through
 a thick slab, where every point is dim but some are the brightest there are, is refined too) and
 that are in optically thick structure (the extinction's range over the 3x3x3 neighbourhood x the
-largest voxel edge above ``THICK``); elsewhere the interpolated values are used as before. Everything is differentiable (extinction, sun direction)
-and runs on the tensors' device.
+largest voxel edge above ``THICK``); elsewhere the interpolated values are used as before.
+Everything is differentiable (extinction, sun direction) and runs on the tensors' device.
 """
 
 from __future__ import annotations

@@ -9,9 +9,13 @@ convention is exactly this one, so it is differentiable in both the values and t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
+
+Vec3 = tuple[float, float, float]  # a point or an extent (km) along x, y, z
+Shape3 = tuple[int, int, int]  # voxels along x, y, z
 
 
 @dataclass(frozen=True)
@@ -25,7 +29,7 @@ class GridSpec:
     def __post_init__(self) -> None:
         if len(self.lower) != 3 or len(self.upper) != 3 or len(self.shape) != 3:
             raise ValueError("GridSpec needs 3 values each for lower, upper and shape")
-        for a, b in zip(self.lower, self.upper):
+        for a, b in zip(self.lower, self.upper, strict=True):
             if not b > a:
                 raise ValueError(f"GridSpec upper {self.upper} must exceed lower {self.lower} on every axis")
         if min(self.shape) < 1:
@@ -34,7 +38,7 @@ class GridSpec:
     @property
     def spacing(self) -> tuple[float, float, float]:
         """Voxel edge lengths (km) along x, y, z."""
-        return tuple((u - l) / n for l, u, n in zip(self.lower, self.upper, self.shape))
+        return cast(Vec3, tuple((u - l) / n for l, u, n in zip(self.lower, self.upper, self.shape, strict=True)))
 
     @property
     def num_voxels(self) -> int:

@@ -17,10 +17,11 @@ exploits, and what ``metaball_optical_depth`` integrates exactly.
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
 import torch
 
-from forward.grid import GridSpec
+from forward.grid import GridSpec, Shape3, Vec3
 from forward.safe import safe_sqrt
 
 # f(q) = sum_k KERNEL_COEFFS[k] q^k
@@ -63,13 +64,13 @@ def grid_spec_for_metaballs(
     """Grid of cubic voxels over the balls' support: ``resolution`` voxels along the longest axis,
     plus ``margin_voxels`` of empty space on each side."""
     lo, hi = metaball_bounds(centres, radii)
-    extent = max(h - l for l, h in zip(lo, hi))
+    extent = max(h - l for l, h in zip(lo, hi, strict=True))
     h = extent / max(resolution - 2 * margin_voxels, 1)
-    shape = tuple(max(int(math.ceil((b - a) / h + 2 * margin_voxels)), 1) for a, b in zip(lo, hi))
-    mid = [(a + b) / 2 for a, b in zip(lo, hi)]
-    lower = tuple(m - n * h / 2 for m, n in zip(mid, shape))
-    upper = tuple(m + n * h / 2 for m, n in zip(mid, shape))
-    return GridSpec(lower, upper, shape)
+    shape = tuple(max(int(math.ceil((b - a) / h + 2 * margin_voxels)), 1) for a, b in zip(lo, hi, strict=True))
+    mid = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+    lower = tuple(m - n * h / 2 for m, n in zip(mid, shape, strict=True))
+    upper = tuple(m + n * h / 2 for m, n in zip(mid, shape, strict=True))
+    return GridSpec(cast(Vec3, lower), cast(Vec3, upper), cast(Shape3, shape))
 
 
 def voxelize_metaballs(
@@ -118,9 +119,10 @@ def voxelize_metaballs(
         for start in range(0, members.numel(), per_chunk):
             ids = members[start : start + per_chunk]
             # separable: per axis, the voxel indices, their validity and squared distances (b, k)
-            q = 0.0
-            flat = 0
-            valid = True
+            # a number before the first axis, a tensor (b, k, k, k) after it
+            q: Any = 0.0
+            flat: Any = 0
+            valid: Any = True
             for axis in range(3):
                 idx = first[ids, axis][:, None] + offs  # (b, k)
                 ok = idx <= last[ids, axis][:, None]

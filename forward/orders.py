@@ -25,11 +25,13 @@ directional one; ``sources_at_samples`` turns the interpolated channels into per
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 
 from forward.diffusion import diffusion_source, evaluate_directional
-from forward.grid import GridSpec, sample_grid
+from forward.grid import GridSpec, Shape3, Vec3, sample_grid
 from forward.phase import mean_cosine, phase_function
 from forward.reference_pattern import apply_reference_pattern, build_reference_pattern
 
@@ -42,8 +44,8 @@ def downsample(field: torch.Tensor, spec: GridSpec, factor: int) -> tuple[torch.
     f = F.pad(field, (0, pads[2], 0, pads[1], 0, pads[0]))
     coarse = F.avg_pool3d(f[None, None], factor)[0, 0]
     h = spec.spacing
-    upper = tuple(lo + n * hh * factor for lo, n, hh in zip(spec.lower, coarse.shape, h))
-    return coarse, GridSpec(spec.lower, upper, tuple(coarse.shape))
+    upper = tuple(lo + n * hh * factor for lo, n, hh in zip(spec.lower, coarse.shape, h, strict=True))
+    return coarse, GridSpec(spec.lower, cast(Vec3, upper), cast(Shape3, tuple(coarse.shape)))
 
 
 def downsample_seen_by_scatterers(field: torch.Tensor, extinction: torch.Tensor, spec: GridSpec,
@@ -114,6 +116,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
             parts["sun_order3"] = j3[None]
     use_diffusion = method in ("diffusion", "reference_pattern+diffusion")
     if method == "auto":
+        assert j2 is not None and j3 is not None  # the pattern ran above
         # energy of each order in the view direction over the whole cloud
         p1 = phase_function((sun_direction * view).sum(), medium.g, medium.phase_model, medium.rayleigh_fraction)
         e1 = _float((sigma_c * torch.as_tensor(medium.albedo) * p1 * trans_c).sum())
@@ -179,9 +182,9 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     irradiance of sky element l and t_l the cloud's transmittance towards it (similarity scaling as
     for the sun). Returns (3, 4, nx, ny, nz): per colour the directional source of
     ``forward.diffusion.diffusion_source`` (radiance), and info."""
-    from forward.sky_light import as_radiance_function, element_intensities, element_transmittances, sky_elements
-
     import math
+
+    from forward.sky_light import as_radiance_function, element_intensities, element_transmittances, sky_elements
 
     dtype = extinction.dtype
     sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)

@@ -34,7 +34,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -181,7 +181,7 @@ class SweepGeometry:
 
     def __init__(self, sigma: torch.Tensor, spacing, dirs: torch.Tensor):
         self.shape = tuple(sigma.shape)
-        self.groups = []
+        self.groups: list[dict[str, Any]] = []
         h = [float(v) for v in spacing]
         d = dirs.to(sigma.dtype)
         scaled = d.abs() / torch.tensor(h, dtype=d.dtype, device=d.device)
@@ -232,7 +232,7 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         Yg, wYg = Y[idx], weights[idx, None] * Y[idx]
         Kg = idx.numel()
 
-        def perm_field(x):  # (C, ..., nx, ny, nz) -> the sweep axis first (storage order)
+        def perm_field(x, perm=perm):  # (C, ..., nx, ny, nz) -> the sweep axis first (storage order)
             lead = x.dim() - 3
             return x.permute(*range(lead), *[lead + p for p in perm])
 
@@ -240,7 +240,9 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         bm = perm_field(beam) if beam is not None else None
         bp = beam_phase[idx] if beam_phase is not None else None
         n = geometry.shape[perm[0]]
-        C = (src if src is not None else bm if bm is not None else boundary).shape[0]
+        given = src if src is not None else bm if bm is not None else boundary
+        assert given is not None, "sweep needs a source, a beam or a boundary"
+        C = given.shape[0]
         plane_shape = tuple(geometry.shape[p] for p in perm[1:])
         bc = boundary[:, idx] if boundary is not None else None
         I_prev, S_prev = None, None
@@ -251,12 +253,14 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
             if src is not None:
                 S = S + torch.einsum("km,cmab->ckab", Yg, src[:, :, i])
             if bm is not None:
+                assert bp is not None, "a beam needs its beam_phase"
                 S = S + bm[:, i][:, None] * bp[None, :, None, None]
             if I_prev is None:
                 shape = (C, Kg) + tuple(S.shape[2:])
                 I_up = bc[:, :, None, None].expand(shape) if bc is not None else S.new_zeros(shape)
                 S_up = torch.zeros_like(S)
             else:
+                assert S_prev is not None  # set together with I_prev
                 if bc is None:  # both with zero padding: one convolution
                     both = _interp(torch.cat([I_prev, S_prev], 0), gr["W"], None)
                     I_up, S_up = both[:C], both[C:]
@@ -271,7 +275,7 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         moments = torch.stack(planes, 2)  # (C, M, n, nb, nc) in storage order
         inverse = [perm.index(q) for q in range(3)]
         parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
-    return sum(parts)
+    return cast(torch.Tensor, sum(parts))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -391,7 +395,7 @@ class _ImplicitSolve(torch.autograd.Function):
         # this Function), so differentiate with respect to aliases of the params that x was not
         # computed from; the aliases keep the params' graph for the next derivative
         alias = [p.view_as(p) for p in params]
-        wanted = [a for a, need in zip(alias, needs[3:]) if need]
+        wanted = [a for a, need in zip(alias, needs[3:], strict=True) if need]
         grads = torch.autograd.grad(T(x, *alias), wanted, lam, create_graph=True, allow_unused=True) if wanted else []
         it = iter(grads)
         out = [next(it) if need else None for need in needs[3:]]
@@ -450,8 +454,11 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     degrees = torch.tensor(degree_of_each_harmonic(L), device=device)
     a_m = albedo_s * chi_s[degrees]  # (M,)
     geo = SweepGeometry(sigma_s, spacing, dirs)
-    beam = beam_phase = bc = None
+    beam: torch.Tensor | None = None
+    beam_phase: torch.Tensor | None = None
+    bc: torch.Tensor | None = None
     if scaled_sun_transmittance is not None:
+        assert sun_direction is not None, "a sun beam needs sun_direction"
         s = sun_direction.to(dtype) / sun_direction.to(dtype).norm()
         cos = (dirs * -s).sum(-1)  # scattering angle from the sun's beam into each direction
         Pl = legendre_polynomials(L, cos)  # (L + 1, K)

@@ -29,6 +29,7 @@ in the view direction, to be multiplied by extinction in the ray march.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -275,7 +276,7 @@ def segment_optical_depth(sigma_shift: _Shifter, offset, spacing) -> torch.Tenso
     if length == 0:
         return None  # type: ignore[return-value]
     n = max(int(o.abs().max()), 1)
-    acc = 0
+    acc: Any = 0  # a tensor after the first step
     for k in range(n):
         q = torch.round(o * (k + 0.5) / n).long().tolist()
         acc = acc + sigma_shift(q)
@@ -350,7 +351,7 @@ def apply_reference_pattern(
         for i in idx3.tolist():
             groups.setdefault(tuple(pattern.offsets3_first[i].tolist()), []).append(i)
         for o1, members in groups.items():
-            inner = 0
+            inner: Any = 0  # a tensor after the first member
             for i in members:
                 inner = inner + pattern.weight3[i] * lit(pattern.offsets3_second[i].tolist())
             inner_shift = _Shifter(inner, pad)

@@ -46,13 +46,13 @@ SUPPORTED_K = (6, 14, 18, 26)
 def _element_directions(K: int) -> list[tuple[float, float, float]]:
     axes = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
     corners = [(sx, sy, sz) for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)]
-    edges = []
+    edges: list[tuple[int, int, int]] = []
     for a, b in ((0, 1), (0, 2), (1, 2)):
         for sa in (1, -1):
             for sb in (1, -1):
-                v = [0, 0, 0]
-                v[a], v[b] = sa, sb
-                edges.append(tuple(v))
+                e = [0, 0, 0]
+                e[a], e[b] = sa, sb
+                edges.append((e[0], e[1], e[2]))
     if K == 6:
         dirs = axes
     elif K == 14:
@@ -66,7 +66,7 @@ def _element_directions(K: int) -> list[tuple[float, float, float]]:
     out = []
     for v in dirs:
         n = math.sqrt(sum(c * c for c in v))
-        out.append(tuple(c / n for c in v))
+        out.append((v[0] / n, v[1] / n, v[2] / n))
     return out
 
 

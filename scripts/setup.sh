@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Install cloudfit and either run the main job or the whole test suite.
 #   bash scripts/setup.sh run    # install, then fit the built-in synthetic target (no arguments needed)
-#   bash scripts/setup.sh test   # install with test extras, then run the full test suite
+#   bash scripts/setup.sh test   # install with test extras, lint (ruff) and type-check (mypy), then run the
+#                                # full test suite; any finding fails the job
 # torch: where one is installed (CPU or CUDA) it is kept; where none is, the CPU build torch==2.13.0
 # is installed (never a CUDA build).
 set -euo pipefail
@@ -32,5 +33,10 @@ case "$mode" in
     mkdir -p out
     exec "$PY" -m cloudfit.cli fit -o out/fit ;;
   test)
+    # lint and types first (settings in pyproject.toml: [tool.ruff], [tool.mypy] with the checked packages)
+    echo "[setup] ruff check cloudfit forward tests experiments"
+    "$PY" -m ruff check cloudfit forward tests experiments
+    echo "[setup] mypy (forward, cloudfit/fit)"
+    "$PY" -m mypy
     exec "$PY" -m pytest -q -p no:cacheprovider --timeout=900 tests ;;
 esac

@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from forward import colour
-from forward.atmosphere import (Atmosphere, AtmosphereSky, aerial_perspective, default_atmosphere, sky_radiance,
-                                sun_irradiance_at)
+from forward.atmosphere import Atmosphere, AtmosphereSky, aerial_perspective, default_atmosphere, sky_radiance, sun_irradiance_at
 
 F64 = torch.float64
 F32 = torch.float32

@@ -15,7 +15,8 @@ D = torch.float64
 
 def _cam(w=32, h=24):
     # looking along +y from -y: world +x is image right, world +z is image up
-    return PinholeCamera(torch.tensor([0.0, -5.0, 0.0], dtype=D), torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, w, h)
+    return PinholeCamera(torch.tensor([0.0, -5.0, 0.0], dtype=D), torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D),
+                         30.0, w, h)
 
 
 def test_pixel_origin_top_left_and_y_down():

@@ -9,8 +9,15 @@ import pytest
 import torch
 
 from forward.camera import PinholeCamera
-from forward.diffusion import (_face_coeff, _pad_axis, apply_operator, diffusion_source, evaluate_directional,
-                               face_fluxes, solve_diffusion)
+from forward.diffusion import (
+    _face_coeff,
+    _pad_axis,
+    apply_operator,
+    diffusion_source,
+    evaluate_directional,
+    face_fluxes,
+    solve_diffusion,
+)
 from forward.grid import DensityGrid, GridSpec, slab_grid
 from forward.lights import ConstantSky, Medium, Sun
 from forward.montecarlo import slab_radiance

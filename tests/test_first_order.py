@@ -22,7 +22,7 @@ def _field(shape=(6, 5, 4), seed=0):
 def _brute(values, spec, start, direction, length, n=40001):
     t = torch.linspace(0.0, 1.0, n, dtype=D)
     out = []
-    for s, L in zip(start, length):
+    for s, L in zip(start, length, strict=True):
         pts = s + (t * L)[:, None] * direction
         f = sample_grid(values, spec, pts)
         out.append(torch.trapezoid(f, t * L))
@@ -71,7 +71,8 @@ def test_sun_optical_depth_matches_a_fine_march():
     sun = sun / sun.norm()
     tau_grid = optical_depth_towards(values, spec, sun)
     g = torch.Generator().manual_seed(2)
-    pts = torch.rand(20, 3, generator=g, dtype=D) * torch.tensor([1.6, 1.2, 0.8], dtype=D) + torch.tensor([-0.8, -0.6, -0.4], dtype=D)
+    pts = (torch.rand(20, 3, generator=g, dtype=D) * torch.tensor([1.6, 1.2, 0.8], dtype=D)
+           + torch.tensor([-0.8, -0.6, -0.4], dtype=D))
     # a near part long enough to leave the box: then the result is the exact line integral to the face
     got = sun_optical_depth(pts, values, tau_grid, spec, sun, near_km=4.0)
     ref = _brute(values, spec, pts, sun, torch.full((20,), 4.0, dtype=D), n=80001)
@@ -124,7 +125,8 @@ def test_render_refines_and_stays_differentiable_in_thick_voxels():
                         torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 4, 4)
 
     def fn(ext, sun_dir):
-        res = render(grid, Medium(ext, 0.95, 0.7, "henyey_greenstein", 0.0), Sun(sun_dir / sun_dir.norm(), torch.ones(3, dtype=D)),
+        res = render(grid, Medium(ext, 0.95, 0.7, "henyey_greenstein", 0.0),
+                     Sun(sun_dir / sun_dir.norm(), torch.ones(3, dtype=D)),
                      ConstantSky(torch.zeros(3, dtype=D)), cam, RenderSettings(step_voxels=0.7))
         fn.info = res.info
         return res.components["sun_single"]

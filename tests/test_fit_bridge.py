@@ -13,13 +13,13 @@ import torch
 jax = pytest.importorskip("jax")
 pytest.importorskip("optimistix")
 
+import jax.numpy as jnp  # noqa: E402
+
 from cloudfit.fit import FitOptions, build_model, initial_state, render_scene_target  # noqa: E402
 from cloudfit.fit.jax_bridge import TorchFunction, jax_function, x64  # noqa: E402
 from cloudfit.fit.losses import Objective, build_levels  # noqa: E402
 from cloudfit.fit.params import FitParameters  # noqa: E402
 from cloudfit.fit.targets import random_cloud_scene  # noqa: E402
-
-import jax.numpy as jnp  # noqa: E402
 
 TOL = 1e-6
 
@@ -247,8 +247,7 @@ def test_bridge_uses_public_jax_only_and_keeps_x64_as_it_was():
 def test_exception_inside_a_callback_becomes_a_status(mode, x64_on):
     """An objective that raises inside a callback gives NaN outputs, a status flag and the original
     message in the function's own error record, never an exception through JAX."""
-    from cloudfit.fit.jax_bridge import (STATUS_JACOBIAN_FAILED, STATUS_OK, STATUS_VALUE_FAILED,
-                                         BridgeCallbackError)
+    from cloudfit.fit.jax_bridge import STATUS_JACOBIAN_FAILED, STATUS_OK, STATUS_VALUE_FAILED, BridgeCallbackError
 
     obj, _, _ = _tiny_objective(fail_after=0)
     tf = TorchFunction(obj.residuals, 3, 4)

@@ -18,7 +18,8 @@ from cloudfit.fit.targets import random_cloud_scene
 
 def _cmd(target, scene, out, resume):
     c = [sys.executable, "-m", "cloudfit.cli", "fit", str(target), "--scene", str(scene), "-o", str(out), "--quiet",
-         "--iters", "8,8", "--set", "model=scene", "--set", "checkpoint_every=1", "--set", "uncertainty=false", "--set", "poor_fit_rmse=0"]
+         "--iters", "8,8", "--set", "model=scene", "--set", "checkpoint_every=1", "--set", "uncertainty=false",
+         "--set", "poor_fit_rmse=0"]
     return c + (["--resume"] if resume else [])
 
 

@@ -15,7 +15,7 @@ from cloudfit.fit.losses import Objective, build_levels
 from cloudfit.fit.params import FitParameters
 from cloudfit.fit.targets import random_cloud_scene
 from cloudfit.fit.uncertainty import uncertainties
-from cloudfit.fit.views import (MultiViewObjective, density_volume_error, orbit_cameras, render_scene_views)
+from cloudfit.fit.views import MultiViewObjective, density_volume_error, orbit_cameras, render_scene_views
 from cloudfit.scene import parse_scene
 
 
@@ -64,7 +64,7 @@ def test_multiview_loss_and_residuals_are_the_views_sums():
     params = FitParameters.for_state(free, state)
     u = params.pack(state)
     objs = [Objective(m, params, state, build_levels(v.image, v.weight, v.cloud, 0, m.dtype)[0], {"l2": 1.0}, 16,
-                      1e-3 if i == 0 else 0.0, u if i == 0 else None) for i, (m, v) in enumerate(zip(models, views))]
+                      1e-3 if i == 0 else 0.0, u if i == 0 else None) for i, (m, v) in enumerate(zip(models, views, strict=True))]
     mv = MultiViewObjective(objs)
     u2 = u + 0.05
     total = float(mv.loss(u2))

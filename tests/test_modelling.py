@@ -49,7 +49,7 @@ def test_same_seed_gives_same_balls():
     assert not np.array_equal(a.centres[: len(c)], c.centres[: len(a)])
     # every level, too, and grow() from given base balls
     la, lb = grow_levels("towering_cumulus", seed=2, n_balls=120), grow_levels("towering_cumulus", seed=2, n_balls=120)
-    assert all(x.equals(y) for x, y in zip(la, lb))
+    assert all(x.equals(y) for x, y in zip(la, lb, strict=True))
     base = base_balls("cumulus", seed=1)
     assert grow(base, GrowthConfig(n_balls=60), seed=4)[-1].equals(grow(base, GrowthConfig(n_balls=60), seed=4)[-1])
 
@@ -103,7 +103,7 @@ def test_preset_ball_counts(name, expected):
     new = np.diff([len(x) for x in levels]).tolist()
     assert new == _level_counts(expected - CLOUD_TYPES[name].n_base, 3, 2.0)
     # each level keeps the previous balls and adds smaller ones
-    for prev, cur in zip(levels, levels[1:]):
+    for prev, cur in zip(levels, levels[1:], strict=False):  # consecutive pairs: one shorter on purpose
         assert np.array_equal(cur.centres[: len(prev)], prev.centres)
         assert cur.radii[len(prev):].max() < prev.radii.max()
 

@@ -60,7 +60,8 @@ def disort_radiance(tau, albedo, g, mu0, mus, phis, nquad=128, nfourier=64, beam
             out = PythonicDISORT.pydisort(np.array([tau]), np.array([albedo]), nquad, leg[None, :], 1.0, 0.0, 0.0,
                                           b_neg=1.0, **kw)
             u = interpolate(out[4])
-        rad = np.array([float(np.squeeze(u(m, 0.0 if m > 0 else tau, p % (2 * math.pi)))) for m, p in zip(mus, phis)])
+        rad = np.array([float(np.squeeze(u(m, 0.0 if m > 0 else tau, p % (2 * math.pi))))
+                        for m, p in zip(mus, phis, strict=True)])
         fp, fm = out[1], out[2]
         refl = float(fp(0.0)) / mu0 if beam else float("nan")
         t_diff, t_dir = (float(x) / mu0 for x in fm(tau)) if beam else (float("nan"), float("nan"))
@@ -151,7 +152,7 @@ def test_slab_single_scattering_matches_formula(tau, mu0, model, rf):
     phis = [0.0, 2.0, math.pi, math.pi, 0.0, 1.0, 0.0, math.pi]
     r = slab_radiance(tau, ALBEDO, G, model, mu0, mus, phis, n_photons=100_000, seed=1, max_order=1,
                       rayleigh_fraction=rf, all_orders=False)
-    for i, (m, p) in enumerate(zip(mus, phis)):
+    for i, (m, p) in enumerate(zip(mus, phis, strict=True)):
         ref = single_scattering(tau, ALBEDO, G, model, rf, mu0, m, p)
         mc, se = float(r["radiance_per_order"][1, i]), float(r["radiance_per_order_stderr"][1, i])
         assert abs(mc - ref) <= Z * se + 1e-12, (m, p, mc, se, ref)
@@ -325,7 +326,8 @@ def _small_scene(seed, spp=64):
     grid = DensityGrid(torch.exp(-(c**2).sum(-1) / 0.3) * 2.0, spec)
     medium = Medium(extinction_scale=3.0, albedo=0.99, g=G, phase_model="cornette_shanks", rayleigh_fraction=0.05)
     sun = Sun(direction_from_angles(50.0, 30.0).to(torch.float64), torch.tensor([1.0, 0.9, 0.8], dtype=torch.float64))
-    sky = ConstantSky(torch.tensor([0.1, 0.2, 0.4], dtype=torch.float64), ground_radiance=torch.tensor([0.05, 0.05, 0.05], dtype=torch.float64))
+    sky = ConstantSky(torch.tensor([0.1, 0.2, 0.4], dtype=torch.float64),
+                      ground_radiance=torch.tensor([0.05, 0.05, 0.05], dtype=torch.float64))
     cam = PinholeCamera(torch.tensor([0.0, -4.0, 1.0], dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
                         torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 35.0, 4, 3)
     st = MonteCarloSettings(samples_per_pixel=spp, max_order=3, seed=seed, batch_size=500)  # 2 batches

@@ -203,8 +203,9 @@ def test_stochastic_selection_is_unbiased_over_seeds():
     # of the seeds' spread (+0.5 %), and that standard error must be small enough to mean something
     for order, n1 in ((2, pat.stats["kept2"] // 2), (3, pat.stats["kept3"] // 2)):
         full = (full2, full3)[order - 2][inner].mean()
-        vals = torch.tensor([float(apply_reference_pattern(sigma, t_sun, (h, h, h), pat, n1=n1, seed=seed)[order - 2][inner].mean() / full)
-                             for seed in range(seeds)])
+        vals = torch.tensor([
+            float(apply_reference_pattern(sigma, t_sun, (h, h, h), pat, n1=n1, seed=seed)[order - 2][inner].mean() / full)
+            for seed in range(seeds)])
         err, se = float(vals.mean() - 1), float(vals.std() / math.sqrt(seeds))
         assert float(vals.std()) > 0.01  # the selection really is random
         assert se < 0.06 and abs(err) < 3 * se + 0.005, (order, n1, err, se)

@@ -105,7 +105,7 @@ def test_render_with_discrete_ordinates_gradcheck():
     """float64 gradcheck of the orders >= 2 through the whole render (voxelise -> sun sweep ->
     delta-M -> ordinates solve with its adjoint -> scaled camera march) in centres, extinction,
     albedo, g and the sun direction (of a weighted sum of the pixels: one adjoint solve per check).
-    Second derivatives: ``test_render_with_discrete_ordinates_gradgradcheck``.""" 
+    Second derivatives: ``test_render_with_discrete_ordinates_gradgradcheck``."""
     from forward.camera import PinholeCamera
     from forward.grid import DensityGrid
     from forward.lights import ConstantSky, Sun

@@ -1,6 +1,7 @@
 """float64 gradcheck through the whole render (voxelise -> sun sweep -> march -> composite) on a
 tiny scene, for every parameter the fitter frees."""
 
+import pytest
 import torch
 
 from forward.camera import PinholeCamera
@@ -17,7 +18,8 @@ def _scene():
     r = torch.tensor([0.35, 0.25, 0.2], dtype=D)
     d = torch.tensor([1.0, 0.8, 0.6], dtype=D)
     spec = grid_spec_for_metaballs(c, r, 8)  # fixed during the check, as in a fit iteration
-    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 5, 4)
+    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D),
+                        30.0, 5, 4)
     return c, r, d, spec, cam
 
 
@@ -45,9 +47,6 @@ def test_gradcheck_whole_render():
         return _image(c, r, d, spec, cam, ext, albedo, g, sun_dir / sun_dir.norm())
 
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-4)
-
-
-import pytest
 
 
 @pytest.mark.parametrize("method", ["reference_pattern", "diffusion", "reference_pattern+diffusion"])

@@ -64,7 +64,8 @@ def test_bad_scene_names_file_and_key(tmp_path, change, key):
 
 def _grid_scene(tmp_path, grid_name):
     return write(tmp_path, GOOD.replace(
-        "metaballs = [ { centre = [0.0, 0.0, 1.0], radius = 0.5, density = 1.0 },\n              { centre = [0.3, 0.0, 1.1], radius = 0.3, density = 0.8 } ]",
+        "metaballs = [ { centre = [0.0, 0.0, 1.0], radius = 0.5, density = 1.0 },\n"
+        "              { centre = [0.3, 0.0, 1.1], radius = 0.3, density = 0.8 } ]",
         f'grid_file = "{grid_name}"\ngrid_lower = [-1.0, -1.0, 0.0]\ngrid_upper = [1.0, 1.0, 2.0]'))
 
 
@@ -93,7 +94,8 @@ def test_cli_bad_scene_is_one_line_exit_2(tmp_path):
 def test_cli_render_writes_exr_png_with_alpha_and_aovs(tmp_path):
     p = write(tmp_path, GOOD)
     out = tmp_path / "img.exr"
-    proc = subprocess.run([sys.executable, "-m", "cloudfit.cli", "render", str(p), "-o", str(out)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "cloudfit.cli", "render", str(p), "-o", str(out)], capture_output=True,
+                          text=True)
     assert proc.returncode == 0, proc.stderr
     data = read_exr(out)
     assert data["RGB"].shape == (12, 16, 3) and data["A"].shape == (12, 16)

@@ -15,21 +15,22 @@ xr = pytest.importorskip("xarray")
 pytest.importorskip("h5netcdf")
 pytest.importorskip("h5py")
 
-from cloudfit.errors import CloudfitInputError
-from cloudfit.gridio import (
+# after the skips on purpose: the module is skipped, not failed, where xarray / h5netcdf are missing
+from cloudfit.errors import CloudfitInputError  # noqa: E402
+from cloudfit.gridio import (  # noqa: E402
     GridData,
     GridFormatError,
     load_density_grid,
     save_density_grid,
 )
-from cloudfit.xarray_io import (
+from cloudfit.xarray_io import (  # noqa: E402
     NetcdfUnavailableError,
     from_xarray,
     read_netcdf,
     to_xarray,
     write_netcdf,
 )
-from forward.grid import DensityGrid, GridSpec
+from forward.grid import DensityGrid, GridSpec  # noqa: E402
 
 LOWER, UPPER = (-1.0, -0.7, 0.3), (1.0, 1.1, 2.1)
 
@@ -63,7 +64,7 @@ def test_dataset_round_trip_is_exact(values, dtype):
     ds = to_xarray(GridData(v, LOWER, UPPER))
     assert ds.attrs["Conventions"] == "CF-1.8"
     assert ds["density"].dims == ("z", "y", "x") and ds["density"].attrs["units"] == "1"
-    for name, axis in zip("xyz", "XYZ"):
+    for name, axis in zip("xyz", "XYZ", strict=True):
         c = ds[name]
         assert c.attrs["units"] == "km" and c.attrs["axis"] == axis and c.attrs["standard_name"] and c.attrs["long_name"]
     i = np.arange(5)
@@ -130,7 +131,7 @@ def _foreign(values, order=("z", "y", "x"), units="km", descending=(), name="ext
 
 
 def _box(values, h=(0.4, 0.45, 0.6)):
-    return LOWER, tuple(l + n * s for l, n, s in zip(LOWER, values.shape, h))
+    return LOWER, tuple(l + n * s for l, n, s in zip(LOWER, values.shape, h, strict=True))
 
 
 @pytest.mark.parametrize("order", [("z", "y", "x"), ("x", "y", "z"), ("y", "z", "x")])

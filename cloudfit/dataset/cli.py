@@ -18,8 +18,8 @@ def add_generate_arguments(p) -> None:
     p.add_argument("-o", "--output", metavar="DATASET", help="dataset directory (created; rerun the same command to resume)")
     p.add_argument("-n", "--num-samples", type=int, default=None, help="override dataset.num_samples")
     p.add_argument("--seed", type=int, default=None, help="override dataset.seed (the global seed)")
-    p.add_argument("--workers", type=int, default=None, help=f"local worker processes (default: CPUs available, here {default_workers()}); "
-                   "1 renders in this process")
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"local worker processes (default: CPUs available, here {default_workers()}); 1 renders in this process")
     p.add_argument("--ray", metavar="ADDRESS", default=None, help="render on a Ray cluster: 'auto', 'ray://host:10001', "
                    "'host:6379', or 'local' to start one on this machine (pip install 'cloudfit[ray]')")
     p.add_argument("--verify", action="store_true", help="check the dataset in -o instead of generating: manifest, "

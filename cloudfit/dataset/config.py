@@ -42,8 +42,10 @@ class DatasetSection:
 
 @dataclass
 class CloudSection:
-    type: Dist = dist("str", ["cumulus", "towering_cumulus"], choices=None, doc="cloud type(s): cumulus, towering_cumulus, cumulonimbus")
-    n_balls: Dist = dist("int", [50, 150], min=1, max=100_000, doc="total metaballs (base + grown); >= the type's base balls (9, 15, 44)")
+    type: Dist = dist("str", ["cumulus", "towering_cumulus"], choices=None, doc=(
+        "cloud type(s): cumulus, towering_cumulus, cumulonimbus"))
+    n_balls: Dist = dist("int", [50, 150], min=1, max=100_000, doc=(
+        "total metaballs (base + grown); >= the type's base balls (9, 15, 44)"))
     levels: Dist = dist("int", 2, min=0, max=12, doc="fractal growth levels")
     flat_bottom: Dist = dist("float", 0.9, min=0.0, max=1.0, doc="suppression of growth on downward faces (0..1)")
     mc_resolution: int = spec("int", 32, min=8, max=512, doc="marching-cubes voxels along the longest axis during growth")
@@ -67,7 +69,8 @@ class SunDistSection:
     elevation_deg: Dist = dist("float", [10.0, 70.0], min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
     azimuth_deg: Dist = dist("float", [0.0, 360.0], unit="deg", doc="sun azimuth, counter-clockwise from +x")
     intensity: Dist = dist("float", 1.0, min=0.0, unit="x irradiance", doc="multiplies irradiance (sky.model = constant)")
-    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, unit="radiance x sr", doc="RGB sun irradiance at intensity 1 (sky.model = constant)")
+    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, unit="radiance x sr", doc=(
+        "RGB sun irradiance at intensity 1 (sky.model = constant)"))
 
 
 @dataclass
@@ -82,8 +85,10 @@ class SkyDistSection:
 @dataclass
 class CameraDistSection:
     azimuth_deg: Dist = dist("float", [0.0, 360.0], unit="deg", doc="direction from the cloud centre to the eye, ccw from +x")
-    elevation_deg: Dist = dist("float", [-10.0, 15.0], min=-89.0, max=89.0, unit="deg", doc="eye elevation seen from the cloud centre")
-    fill: Dist = dist("float", [0.6, 0.95], min=0.05, max=1.5, doc="share of the vertical field of view the cloud's bounding sphere fills")
+    elevation_deg: Dist = dist("float", [-10.0, 15.0], min=-89.0, max=89.0, unit="deg", doc=(
+        "eye elevation seen from the cloud centre"))
+    fill: Dist = dist("float", [0.6, 0.95], min=0.05, max=1.5, doc=(
+        "share of the vertical field of view the cloud's bounding sphere fills"))
     fov_deg: Dist = dist("float", 40.0, min=1.0, max=120.0, unit="deg", doc="vertical field of view")
     width: int = spec("int", 64, min=8, max=4096, unit="px", doc="image width")
     height: int = spec("int", 64, min=8, max=4096, unit="px", doc="image height")
@@ -92,7 +97,8 @@ class CameraDistSection:
 
 @dataclass
 class RenderDistSection:
-    multiple_scattering: Dist = dist("str", "diffusion", doc="none, reference_pattern, diffusion, reference_pattern+diffusion, auto")
+    multiple_scattering: Dist = dist("str", "diffusion", doc=(
+        "none, reference_pattern, diffusion, reference_pattern+diffusion, auto"))
     step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
     sky_elements: int = spec("int", 0, min=0, doc="sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
     max_order: int = spec("int", 3, min=1, max=64, doc="highest order of the reference pattern")
@@ -176,7 +182,8 @@ def parse_config(data: dict, file: str | None = None) -> DatasetConfig:
 def _check_choices(d: Dist, allowed: tuple, where: str, file: str | None) -> None:
     for v in d.values:
         if v not in allowed:
-            raise CloudfitInputError("invalid value", file=file, key=where, expected="one of " + ", ".join(map(repr, allowed)), got=v)
+            raise CloudfitInputError("invalid value", file=file, key=where, expected="one of " + ", ".join(map(repr, allowed)),
+                                     got=v)
 
 
 def _check_combinations(cfg: DatasetConfig, file: str | None) -> None:

@@ -40,7 +40,7 @@ class Dist:
     def support(self) -> list:
         """Values that bound the support (endpoints, or every choice with non-zero weight)."""
         if self.kind == "choice" and self.weights is not None:
-            return [v for v, w in zip(self.values, self.weights) if w > 0]
+            return [v for v, w in zip(self.values, self.weights, strict=True) if w > 0]
         return list(self.values)
 
     def to_toml(self):

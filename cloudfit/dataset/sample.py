@@ -80,8 +80,8 @@ def render_sample_files(config: DatasetConfig | dict, global_seed: int, index: i
         t1 = time.perf_counter()
         timings["grow"] = t1 - t0
         sid = sample_id(index)
-        header = (f"# cloudfit generate: sample {sid} of dataset seed {global_seed}, numpy SeedSequence([{global_seed}, {index}]); "
-                  f"render with: cloudfit render scene.toml\n")
+        header = (f"# cloudfit generate: sample {sid} of dataset seed {global_seed}, "
+                  f"numpy SeedSequence([{global_seed}, {index}]); render with: cloudfit render scene.toml\n")
         toml_text = header + tomli_w.dumps(scene)
         # render exactly what is written: parse the TOML text back
         scfg = parse_scene(tomllib.loads(toml_text), file=f"sample {sid}")

@@ -64,7 +64,7 @@ def scene_dict(cfg: DatasetConfig, p: dict[str, Any], balls, position, look_at) 
     cam = cfg.camera
     scene: dict[str, Any] = {
         "density": {"metaballs": [{"centre": [float(x) for x in c], "radius": float(r), "density": float(d)}
-                                  for c, r, d in zip(balls.centres, balls.radii, balls.densities)],
+                                  for c, r, d in zip(balls.centres, balls.radii, balls.densities, strict=True)],
                     "resolution": int(cfg.cloud.resolution), "density_scale": float(p["cloud.density_scale"])},
         "medium": {"extinction_scale": float(p["medium.extinction_scale"]), "albedo": float(p["medium.albedo"]),
                    "phase": p["medium.phase"], "g": float(p["medium.g"]),

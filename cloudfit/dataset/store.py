@@ -98,7 +98,8 @@ def commit_sample(out_dir: str | os.PathLike, sample: SampleFiles, fsync: bool =
 def _dataset_record(cfg: DatasetConfig) -> dict:
     return {"format": "cloudfit-dataset", "format_version": FORMAT_VERSION, "config": cfg.to_dict(),
             "code_version": code_version(),
-            "files_per_sample": [n for n in SAMPLE_FILES if cfg.output.png or n not in ("image.png", "mask.png")] + ["sample.json"],
+            "files_per_sample": [n for n in SAMPLE_FILES if cfg.output.png or n not in ("image.png", "mask.png")]
+            + ["sample.json"],
             "layout": "samples/<id>/ with id = index zero-padded to 7 digits; manifest.jsonl lists them in index order"}
 
 
@@ -134,7 +135,8 @@ def prepare_output(out_dir: str | os.PathLike, cfg: DatasetConfig, allow_code_ch
         try:
             old = json.loads(meta.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
-            raise CloudfitInputError(f"unreadable dataset.json ({exc})", file=str(meta), fix="delete the directory or choose another") from None
+            raise CloudfitInputError(f"unreadable dataset.json ({exc})", file=str(meta),
+                                     fix="delete the directory or choose another") from None
         if old.get("format") != "cloudfit-dataset":
             raise CloudfitInputError("not a cloudfit dataset", file=str(meta))
         if _config_without_count(old.get("config", {})) != _config_without_count(rec["config"]):

@@ -62,7 +62,8 @@ def list_targets(source: str | Path) -> list[dict]:
     exr_stems = {p.stem for p in paths if p.suffix.lower() == ".exr"}
     if src.is_dir():  # `cloudfit render` writes NAME.exr and its preview NAME.png: the EXR is the target
         paths = [p for p in paths if p.suffix.lower() == ".exr" or p.stem not in exr_stems]
-    out, seen = [], {}
+    out: list[dict] = []
+    seen: dict[str, Path] = {}
     for p in paths:
         name = p.stem
         if name in seen:
@@ -158,7 +159,7 @@ def run_batch(source, outroot, options, workers: int = 1, ray_address: str | Non
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             futs = [ex.submit(fit_target, it, od, str(outroot), 1) for it in items]
-            for it, f in zip(items, futs):
+            for it, f in zip(items, futs, strict=True):
                 rows.append(f.result())
                 _log.info(f"{it['name']}: {rows[-1]['status']}")
     else:

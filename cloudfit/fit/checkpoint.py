@@ -69,7 +69,8 @@ def load_checkpoint(path: str | Path, expect_fingerprint: str | None = None) -> 
         raise CloudfitInputError("not a cloudfit checkpoint", file=str(p), expected="a dict", got=type(data).__name__,
                                  fix="delete it and start again")
     if data.get("version") != VERSION:
-        raise CloudfitInputError("checkpoint from another version", file=str(p), expected=VERSION, got=data.get("version"))
+        raise CloudfitInputError("checkpoint from another version", file=str(p), expected=str(VERSION),
+                                 got=data.get("version"))
     if expect_fingerprint is not None and data.get("fingerprint") != expect_fingerprint:
         raise CloudfitInputError("checkpoint belongs to another fit (different target or options)", file=str(p),
                                  fix="use the same target and options, or another output directory")

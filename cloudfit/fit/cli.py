@@ -7,11 +7,10 @@ are printed next to the truth."""
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from pathlib import Path
-
-import logging
 
 from cloudfit.errors import CloudfitInputError
 

@@ -204,10 +204,10 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
             keep = [i for i in range(B) if i != b]
             s = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
             incs.append((loss_of(s) - base_loss) / max(base_loss, 1e-30))
-        order = np.argsort(incs)
+        ranked = np.argsort(incs)
         log.append(dict(stage=stage, action="prune-test", balls=B,
-                        smallest_increases=[round(float(incs[int(b)]), 6) for b in order[:6]]))
-        drop = [int(b) for b in order[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
+                        smallest_increases=[round(float(incs[int(b)]), 6) for b in ranked[:6]]))
+        drop = [int(b) for b in ranked[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
         if drop:
             keep = [i for i in range(B) if i not in drop]
             state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
@@ -471,6 +471,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
             n_iters = options.iters[stage]
             resuming_here = ck is not None and stage == start_stage and ck.get("solver") is not None
             if resuming_here:
+                assert ck is not None
                 params = FitParameters.from_json(ck["params"])
                 u_prior = ck["u_prior"]
                 stage_loss0 = ck["stage_loss0"]
@@ -492,6 +493,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
             solver = _make_solver(name, objective, u_prior, options, n_iters)
             it0 = 0
             if resuming_here:
+                assert ck is not None
                 solver.load_state_dict(ck["solver"])
                 it0 = start_iter
             last_objective = (objective, stage, solver)

@@ -54,13 +54,12 @@ enter it around every ``init`` / ``step`` / checkpoint load. ``forward`` never i
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Callable
-
-import numpy as np
-import torch
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import torch
 
 __all__ = ["TorchFunction", "BridgeAdjointError", "BridgeCallbackError", "jax_function", "x64",
            "STATUS_OK", "STATUS_VALUE_FAILED", "STATUS_JACOBIAN_FAILED", "STATUS_VJP_FAILED"]
@@ -84,9 +83,9 @@ def x64():
     """Context manager: ``jax_enable_x64`` on inside, the previous value restored on exit (also on
     an exception). Arrays made inside keep their float64 dtype outside; code that traces or creates
     JAX arrays for a float64 solve (``jnp.asarray``, ``jax.jit`` calls) belongs inside."""
-    enable = getattr(jax, "enable_x64", None)
+    enable: Any = getattr(jax, "enable_x64", None)
     if enable is None:  # pragma: no cover - older JAX spells it jax.experimental.enable_x64
-        from jax.experimental import enable_x64 as enable
+        from jax.experimental import enable_x64 as enable  # type: ignore[attr-defined,no-redef]
     return enable(True)
 
 
@@ -279,7 +278,7 @@ class TorchFunction:
     def _guard(self, code: int, where: str, compute: Callable, shapes: tuple, dtype) -> tuple:
         dtype = np.dtype(dtype)
         try:
-            outs = tuple(np.asarray(o, dtype=dtype).reshape(s) for o, s in zip(compute(), shapes))
+            outs = tuple(np.asarray(o, dtype=dtype).reshape(s) for o, s in zip(compute(), shapes, strict=True))
             return (*outs, np.asarray(STATUS_OK, dtype=np.int32))
         except Exception as exc:  # noqa: BLE001 - reported through the status, see check_status
             self.stats["errors"] = self.stats.get("errors", 0) + 1
@@ -347,6 +346,7 @@ def jax_function(fun: TorchFunction, mode: str = "jvp", with_status: bool = Fals
         return jax.pure_callback(fun.host_value, (jax.ShapeDtypeStruct((N,), u.dtype), _STATUS), u,
                                  vmap_method="sequential")
 
+    core: Any  # a jax.custom_jvp or a jax.custom_vjp
     if mode == "jvp":
         core = jax.custom_jvp(value)
 

@@ -32,22 +32,23 @@ original exception>"``, which the fit loop reports as ``FitStatus.solver_error``
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import torch
 
 from cloudfit.fit.jax_bridge import BridgeCallbackError, TorchFunction, jax_function, x64
 from cloudfit.fit.torch_solvers import StageSolver
 
-import equinox as eqx  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import optimistix as optx  # noqa: E402
-
 
 def results_message(result) -> tuple[str, str]:
     """(name, readable message) of an optimistix RESULTS value."""
-    msg = optx.RESULTS[result]
+    # RESULTS[value] is equinox's Enumeration lookup of the message (mypy reads it as a generic alias)
+    msg = cast(str, optx.RESULTS[result])  # type: ignore[misc]
     name = "successful"
     for n in ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence", "singular",
               "breakdown", "stagnation"):
@@ -64,6 +65,8 @@ class OptimistixSolver(StageSolver):
         self.name = kind
         self.kind = kind
         P = int(self.u.numel())
+        self.solver: Any  # an optimistix minimiser (bfgs) or least-squares solver
+        f_shape: tuple[int, ...]
         if kind == "bfgs":
             self.tf = TorchFunction(lambda u: objective.loss(u).reshape(1), P, 1, dtype=torch.float64)
             f = jax_function(self.tf, mode="vjp", with_status=True)
@@ -92,7 +95,7 @@ class OptimistixSolver(StageSolver):
             # forward mode goes through torch's double backward: check it is exact before trusting it
             self.tf.check_adjoint(self.u.numpy())
         self.fn = fn
-        self.tags = frozenset()
+        self.tags: frozenset = frozenset()
         with x64():
             self.y = jnp.asarray(self.u.numpy())
             f_struct = jax.ShapeDtypeStruct(f_shape, jnp.float64)

@@ -54,7 +54,8 @@ def weight_pyramid(w: torch.Tensor, levels: int) -> list[torch.Tensor]:
 
 
 def fit_pyramid_shapes(shapes: list[tuple[int, int]], pyr: list[torch.Tensor]) -> list[torch.Tensor]:
-    return [p[:h, :w] for p, (h, w) in zip(pyr, shapes)]
+    # no caller pins the two lengths: levels past the shorter list are dropped, as before
+    return [p[:h, :w] for p, (h, w) in zip(pyr, shapes, strict=False)]
 
 
 @dataclass
@@ -112,7 +113,7 @@ class LossFunction:
         self.norm_l1 = (w[..., None] * t.abs()).sum().clamp_min(1e-30)
         self.eps = log_eps * float(t.mean().clamp_min(1e-12))
         self.log_t = torch.log(t + self.eps)
-        self._msssim = None
+        self._msssim: torch.nn.Module | None = None
 
     @property
     def least_squares(self) -> bool:

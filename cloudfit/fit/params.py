@@ -158,7 +158,7 @@ class FitParameters:
 
     def names(self) -> list[str]:
         out = []
-        for g, n in self.group_sizes().items():
+        for g in self.group_sizes():
             if g == "centres":
                 out += [f"ball{b}.centre.{a}" for b in range(self.num_balls) for a in "xyz"]
             elif g == "radii":
@@ -308,7 +308,7 @@ class SceneModel:
 
     def camera_for(self, width: int, height: int) -> PinholeCamera:
         cam = scaled_camera(self.camera, width, height)
-        return PinholeCamera(*(x.to(self.dtype) for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg,
+        return PinholeCamera(cam.position.to(self.dtype), cam.look_at.to(self.dtype), cam.up.to(self.dtype), cam.fov_y_deg,
                              cam.width, cam.height)
 
     def sun_for(self, state: CloudState) -> Sun:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,11 +42,12 @@ def fitted_scene_dict(result, target, model, views=None) -> dict:
     gain = (2.0 ** _f(s.exposure_stops)) * s.wb_gains().double().numpy()
     cam = model.camera
     balls = [dict(centre=[float(v) for v in c], radius=float(r), density=float(d))
-             for c, r, d in zip(s.centres.double().tolist(), s.radii.double().tolist(), s.densities.double().tolist())]
+             for c, r, d in zip(s.centres.double().tolist(), s.radii.double().tolist(), s.densities.double().tolist(),
+                                strict=True)]
     sun_dir = model.sun_for(s).direction.double()
     sun_dir = (sun_dir / sun_dir.norm()).tolist()
     irr = (model.sun_irradiance.double().numpy() * gain).tolist()
-    out = {
+    out: dict[str, Any] = {
         "density": {"metaballs": balls, "resolution": int(model.resolution), "margin_voxels": float(model.margin_voxels)},
         "medium": {"extinction_scale": _f(s.extinction_scale), "albedo": min(_f(s.albedo), 1.0), "phase": model.phase_model,
                    "g": _f(s.g), "rayleigh_fraction": float(model.rayleigh_fraction)},
@@ -89,8 +91,10 @@ def side_by_side(path, target_img, fit_img, weight=None, labels=("target", "fit"
     pad, top = 4, 16
     canvas = Image.new("RGB", (len(panels) * (W * scale + pad) + pad, H * scale + top + pad), (255, 255, 255))
     draw = ImageDraw.Draw(canvas)
-    for i, (p, lab) in enumerate(zip(panels, labels)):
-        im = Image.fromarray(p).resize((W * scale, H * scale), Image.NEAREST)
+    # labels are the caller's: as before, a panel past the last label (or a label past the last panel)
+    # is left out
+    for i, (p, lab) in enumerate(zip(panels, labels, strict=False)):
+        im = Image.fromarray(p).resize((W * scale, H * scale), Image.Resampling.NEAREST)
         x = pad + i * (W * scale + pad)
         canvas.paste(im, (x, top))
         draw.text((x + 2, 2), lab, fill=(0, 0, 0))
@@ -198,7 +202,9 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
         side_by_side(out / "side_by_side.png", target.image, result.fit_image, target.weight)
         paths.update(exr=out / "fit.exr", png=out / "fit.png", side_by_side=out / "side_by_side.png",
                      target_png=out / "target.png")
-        for i, ((vt, _), (vi, va)) in enumerate(zip((views or [])[1:], result.view_images[1:]), start=1):
+        # views=None (a caller that passes no views) writes the first view only, whatever view_images holds
+        extra = zip((views or [])[1:], result.view_images[1:], strict=False)
+        for i, ((vt, _), (vi, va)) in enumerate(extra, start=1):
             write_exr(out / f"fit_view{i}.exr", vi, va)
             side_by_side(out / f"side_by_side_view{i}.png", vt.image, vi, vt.weight)
             paths[f"exr_view{i}"] = out / f"fit_view{i}.exr"

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cloudfit.fit.params import CloudState, FitParameters
 
 
 class FitStatus(enum.Enum):
@@ -14,7 +18,8 @@ class FitStatus(enum.Enum):
     converged = "converged: the solver's convergence test was met"
     max_iterations = "finished: every stage used its iteration budget (no convergence test fired)"
     time_limit = "stopped: the time limit was reached; the best parameters so far are reported"
-    diverged = "diverged: the loss grew past divergence_factor x its stage's initial value; the best parameters so far are reported"
+    diverged = ("diverged: the loss grew past divergence_factor x its stage's initial value; "
+                "the best parameters so far are reported")
     nan = "failed: the loss or its gradient became NaN or infinite; the last finite parameters are reported"
     no_cloud = "no cloud: the target's cloud mask is empty, there is nothing to fit"
     poor_fit = ("poor fit: the fitted cloud leaves most of the masked region's radiance unexplained; the mask "
@@ -50,8 +55,8 @@ class FitResult:
     time_s: float = 0.0
     iterations: int = 0
     evaluations: int = 0
-    state: object | None = None
-    params: object | None = None
+    state: CloudState | None = None
+    params: FitParameters | None = None
     history: list = field(default_factory=list)
     structure: list = field(default_factory=list)
     uncertainty: dict = field(default_factory=dict)

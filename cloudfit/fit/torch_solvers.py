@@ -18,6 +18,7 @@ import torch
 
 class StageSolver:
     name = "base"
+    fallback: str | None = None  # set by the driver when this solver stands in for the one asked for
 
     def __init__(self, objective, u0: torch.Tensor, options, n_iters: int):
         self.objective, self.options, self.n_iters = objective, options, int(n_iters)
@@ -133,6 +134,7 @@ class LBFGSSolver(StageSolver):
                 bad["flag"] = True
                 return torch.tensor(float("inf"), dtype=torch.float64)
             loss.backward()
+            assert self.u.grad is not None  # filled by the backward pass
             if not _finite(self.u.grad):
                 bad["flag"] = True
                 self.u.grad = torch.zeros_like(self.u)

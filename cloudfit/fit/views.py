@@ -12,7 +12,6 @@ i-th image with the i-th camera.
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 
