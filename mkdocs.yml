@@ -1,5 +1,27 @@
 site_name: cloudfit
 docs_dir: docs
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            show_source: false
+            docstring_style: google
+            # the docstrings group parameters ("a, b: ...") and state types in words with units
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
+            show_root_heading: true
+            heading_level: 3
+            members_order: source
+markdown_extensions:
+  - admonition
+  - tables
 nav:
   - Home: index.md
   - Quick start: quickstart.md
@@ -15,3 +37,7 @@ nav:
   - Fitting: fitting.md
   - Synthetic data: dataset.md
   - Performance: performance.md
+  - Tutorial (render, gradient, fit): tutorial.md
+  - API reference: api.md
+  - Data:
+      - Order fractions: data/order_fractions.md
