@@ -21,7 +21,18 @@ of extinction x density on one 64^3 grid around both clouds (voxels where either
 
     python experiments/fit_tomography.py render [seeds] [size] [spp_per_half]
     python experiments/fit_tomography.py fit [seeds] [views] [iters]     # e.g. fit 0 1,3,5 60,80,30
+    python experiments/fit_tomography.py voxels [seeds] [views] [iters] [resolution] [ms_method] [smooth_weight] [optimizer] [lr]
     python experiments/fit_tomography.py table                          # -> docs/data/fit_tomography.csv
+
+``voxels``: the metaball fit of n views (fit<n>/fitted_scene.toml; skipped when absent) voxelised on
+``resolution`` (default 28) cubic voxels along the longest axis with 3 empty voxels of margin, then
+refined voxel by voxel against the same view EXRs (``cloudfit.fit.voxels.refine_voxels``; defaults:
+Adam lr 0.2, 20 iterations, smoothness weight 0.1, orders >= 2 by discrete ordinates n = 2 as the
+metaball fit's last stage, 6 sky elements; g, albedo, extinction, sun, sky and exposure fixed at the
+metaball fit's) -> voxels<n>/tomography.json (``grid_volume_error``: the same metric on the voxel
+grid; also the metaball init's and the truth's own error on that grid, the image losses of the
+init, the result and the truth, and the 3-D error every 5 evaluations) and voxels<n>/density.npz.
+The table gets a column ``method`` (metaballs / voxels).
 
 One torch thread and one Dr.Jit thread per process.
 """
@@ -150,16 +161,98 @@ def fit_cloud(seed: int, n_views: int, iters: list) -> dict:
     return row
 
 
+def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
+                ms_method: str = "discrete_ordinates", smooth_weight: float = 0.1, optimizer: str = "adam",
+                lr: float = 0.2) -> dict | None:
+    import dataclasses
+
+    from cloudfit.fit.views import load_views
+    from cloudfit.fit.voxels import grid_volume_error, image_losses, refine_voxels, voxel_init
+    from cloudfit.scene import load_metaball_arrays, load_scene
+
+    d = OUT / f"seed{seed}"
+    fitted = d / f"fit{n_views}" / "fitted_scene.toml"
+    if not fitted.is_file():
+        print(f"seed{seed} views {n_views}: no metaball fit ({fitted} absent), skipped", flush=True)
+        return None
+    cfg = load_scene(d / "scene.toml")
+    idx = SUBSETS[n_views]
+    sub = dataclasses.replace(cfg, camera=cfg.cameras[idx[0]], cameras=[cfg.cameras[i] for i in idx])
+    views = load_views([d / f"view{i}.exr" for i in idx], scene=sub)
+    fcfg = load_scene(fitted)
+    report = json.loads((d / f"fit{n_views}" / "report.json").read_text())
+    exposure = float(report.get("physical", {}).get("exposure_stops", 0.0))
+    truth = json.loads((d / "truth.json").read_text())
+    balls = cfg.density.metaballs
+    true = ([b["centre"] for b in balls], [b["radius"] for b in balls], [b["density"] for b in balls])
+    ext_fit, ext_true = float(fcfg.medium.extinction_scale), float(truth["extinction_scale"])
+    init = voxel_init(load_metaball_arrays(fcfg), resolution=resolution, margin_voxels=3.0)
+    kw = dict(ms_method=ms_method, sky_elements=6, ordinates_n=2, exposure_stops=exposure)
+    # the truth on the same grid: what the grid can represent, and its own image losses (noise + model)
+    from forward.grid import DensityGrid
+    from forward.metaballs import voxelize_metaballs
+
+    tb = [torch.as_tensor(np.asarray(a, dtype=np.float64)) for a in true]
+    true_grid = DensityGrid((voxelize_metaballs(tb[0].reshape(-1, 3), tb[1], tb[2], init.spec)
+                             * ext_true / ext_fit).float(), init.spec)
+    true_loss = sum(image_losses(views, fcfg, true_grid, **kw))
+    curve = []  # the 3-D error along the way (every 5 evaluations): is there a better point to stop at?
+
+    def progress(h, rho):
+        if h["evaluation"] % 5 == 0:
+            e = grid_volume_error(DensityGrid(rho, init.spec), true, ext_fit, ext_true)
+            curve.append([h["evaluation"], round(h["image_loss"], 4), round(e["rel_rmse"], 4), round(e["bias"], 4)])
+
+    res = refine_voxels(views, fcfg, init, iters=iters, smooth_weight=smooth_weight, optimizer=optimizer, lr=lr,
+                        progress=progress, **kw)
+    e_init = grid_volume_error(init, true, ext_fit, ext_true)
+    e_true = grid_volume_error(true_grid, true, ext_fit, ext_true)
+    err = grid_volume_error(res.density, true, ext_fit, ext_true)
+    meta = json.loads((d / f"fit{n_views}" / "tomography.json").read_text()) \
+        if (d / f"fit{n_views}" / "tomography.json").is_file() else {}
+    row = dict(seed=seed, views=n_views, method="voxels", status="max_iterations",
+               density_rel_rmse=err["rel_rmse"], density_bias=err["bias"],
+               init_rel_rmse=e_init["rel_rmse"], init_bias=e_init["bias"],
+               truth_on_grid_rel_rmse=e_true["rel_rmse"], truth_on_grid_bias=e_true["bias"],
+               image_loss_init=res.info["initial_image_loss"], image_loss=res.image_loss,
+               image_loss_truth=true_loss, true_tau_view0=truth["optical_thickness_view0"],
+               g=float(fcfg.medium.g), true_g=truth["g"], grid="x".join(map(str, init.spec.shape)),
+               iters=iters, ms_method=ms_method, carved_voxels=res.info["carved_voxels"],
+               smooth_weight=smooth_weight, optimizer=optimizer, lr=lr, evaluations=len(res.history),
+               fit_s=res.time_s, metaball_fit_s=meta.get("fit_s", float("nan")),
+               curve_evaluation_imageloss_rmse_bias=curve)
+    out = d / f"voxels{n_views}"
+    out.mkdir(exist_ok=True)
+    np.savez(out / "density.npz", density=res.density.values.numpy(), lower=np.array(init.spec.lower),
+             upper=np.array(init.spec.upper), carved=res.carved.numpy(),
+             loss=np.array(res.loss_history), image_loss=np.array([h["image_loss"] for h in res.history]))
+    (out / "tomography.json").write_text(json.dumps(row, indent=1), encoding="utf-8")
+    print(json.dumps(row), flush=True)
+    return row
+
+
 def table() -> None:
-    rows = [json.loads(p.read_text()) for p in sorted(OUT.glob("seed*/fit*/tomography.json"))]
-    rows.sort(key=lambda r: (r["seed"], r["views"]))
+    rows = []
+    for p in sorted(OUT.glob("seed*/fit*/tomography.json")):
+        r = json.loads(p.read_text())
+        rows.append({"method": "metaballs", **r})
+    for p in sorted(OUT.glob("seed*/voxels*/tomography.json")):  # the csv leaves the per-iteration curve out
+        rows.append({k: v for k, v in json.loads(p.read_text()).items() if not isinstance(v, list)})
+    rows.sort(key=lambda r: (r["seed"], r["views"], r["method"] != "metaballs"))
     path = ROOT / "docs" / "data" / "fit_tomography.csv"
     if rows:
+        fields = list(dict.fromkeys(["seed", "views", "method"] + [k for r in rows for k in r]))
         with path.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
             w.writeheader()
             w.writerows(rows)
     for r in rows:
+        if r["method"] == "voxels":
+            print(f"seed {r['seed']} views {r['views']} voxels: density rel RMSE {r['density_rel_rmse']:.1%}, bias "
+                  f"{r['density_bias']:+.1%} (init {r['init_rel_rmse']:.1%} / {r['init_bias']:+.1%}, truth on the grid "
+                  f"{r['truth_on_grid_rel_rmse']:.1%}), image loss {r['image_loss_init']:.3f} -> {r['image_loss']:.3f} "
+                  f"(truth {r['image_loss_truth']:.3f}), {r['fit_s']:.0f} s")
+            continue
         print(f"seed {r['seed']} views {r['views']}: density rel RMSE {r['density_rel_rmse']:.1%}, bias "
               f"{r['density_bias']:+.1%}, tau0 {r['tau_view0']:.1f} (true {r['true_tau_view0']:.1f}), g {r['g']:.3f}, "
               f"worst view cloud RMSE {r['worst_view_cloud_rel_rmse']:.1%}, {r['fit_s']:.0f} s")
@@ -186,6 +279,17 @@ def main() -> None:
         for s in seeds:
             for n in views:
                 fit_cloud(s, n, iters)
+    elif cmd == "voxels":
+        views = [int(v) for v in sys.argv[3].split(",")] if len(sys.argv) > 3 else [1, 2, 3, 5, 9]
+        iters = int(sys.argv[4]) if len(sys.argv) > 4 else 20
+        resolution = int(sys.argv[5]) if len(sys.argv) > 5 else 28
+        ms_method = sys.argv[6] if len(sys.argv) > 6 else "discrete_ordinates"
+        smooth_weight = float(sys.argv[7]) if len(sys.argv) > 7 else 0.1
+        optimizer = sys.argv[8] if len(sys.argv) > 8 else "adam"
+        lr = float(sys.argv[9]) if len(sys.argv) > 9 else 0.2
+        for s in seeds:
+            for n in views:
+                voxel_cloud(s, n, iters, resolution, ms_method, smooth_weight, optimizer, lr)
     table()
 
 
