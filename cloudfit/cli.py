@@ -179,6 +179,18 @@ def _version() -> str:
         return "unknown"
 
 
+_COMMON_CODES = "2 bad input or a refused request (one line on stderr, nothing written), 130 interrupted"
+EXIT_CODES = {
+    "render": f"exit codes: 0 written, 1 the render was not finite (nothing written), {_COMMON_CODES}",
+    "sky": f"exit codes: 0 written, {_COMMON_CODES}",
+    "model": f"exit codes: 0 written, {_COMMON_CODES}",
+    "fit": f"exit codes: 0 fit succeeded, 3 it ended poor_fit, no_cloud or failed (the report says why; with "
+           f"--batch: any target did), {_COMMON_CODES}",
+    "generate": f"exit codes: 0 done (--verify: the dataset is intact), 1 a worker or --verify failed (rerun to "
+                f"resume), {_COMMON_CODES}",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cloudfit", description=(
         "Differentiable cloud rendering and fitting after Nishita, Dobashi & Nakamae (SIGGRAPH 1996). "
@@ -188,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "130 interrupted")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    r = sub.add_parser("render", help="render a scene to linear EXR (+ sRGB PNG preview)",
+    r = sub.add_parser("render", epilog=EXIT_CODES["render"], help="render a scene to linear EXR (+ sRGB PNG preview)",
                        description="Render SCENE.toml (or a built-in preset) to a linear HDR OpenEXR with "
                                    "RGB, alpha = 1 - transmittance and AOV layers (depth in km, per light path "
                                    "radiance), plus an sRGB PNG preview next to it.")
@@ -204,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch CPU threads (default: torch's choice; the dataset workers use 1)")
     r.set_defaults(func=cmd_render)
 
-    s = sub.add_parser("sky", help="export the atmosphere's sky as an equirectangular EXR",
+    s = sub.add_parser("sky", epilog=EXIT_CODES["sky"], help="export the atmosphere's sky as an equirectangular EXR",
                        description="Compute the Rayleigh+Mie sky for a sun position and write it as an "
                                    "equirectangular linear EXR (+ PNG preview).")
     s.add_argument("--sun-elevation", type=float, required=True, help="sun elevation in degrees (may be negative)")
@@ -216,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", default="sky.exr", help="output .exr path")
     s.set_defaults(func=cmd_sky)
 
-    m = sub.add_parser("model", help="grow a fractal metaball cloud and write a scene",
+    m = sub.add_parser("model", epilog=EXIT_CODES["model"], help="grow a fractal metaball cloud and write a scene",
                        description="Grow a cloud by the paper's fractal metaball method (section 4) and write "
                                    "a scene TOML plus its metaball file.")
     m.add_argument("--type", default="cumulus", help="cumulus, towering_cumulus or cumulonimbus")
@@ -227,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("-o", "--output", default="cloud.toml", help="output scene TOML")
     m.set_defaults(func=cmd_model)
 
-    f = sub.add_parser("fit", help="fit metaballs, g, albedo (and more) to a target image",
+    f = sub.add_parser("fit", epilog=EXIT_CODES["fit"], help="fit metaballs, g, albedo (and more) to a target image",
                        description="Fit cloud parameters to a target render (EXR/PNG with known camera) or photo. "
                                    "With no TARGET, fits the built-in synthetic target.")
     from cloudfit.fit.cli import add_fit_arguments  # torch-free: the parser never loads torch
@@ -235,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_fit_arguments(f)
     f.set_defaults(func=cmd_fit)
 
-    g = sub.add_parser("generate", help="generate a synthetic training dataset",
+    g = sub.add_parser("generate", epilog=EXIT_CODES["generate"], help="generate a synthetic training dataset",
                        description="Draw scenes from a config, render them, write images, labels and AOVs, resumable.")
     from cloudfit.dataset import add_generate_arguments  # torch-free too
 
