@@ -22,7 +22,8 @@ def test_cli_help_is_complete():
     for sub in ("render", "sky", "model", "fit", "generate"):
         proc = subprocess.run([sys.executable, "-m", "cloudfit.cli", sub, "--help"], capture_output=True, text=True)
         assert proc.returncode == 0 and "usage: cloudfit " + sub in proc.stdout
-        assert "exit codes: 0 " in proc.stdout and "2 bad input" in proc.stdout, sub  # documented in every --help
+        text = " ".join(proc.stdout.split())  # argparse wraps the epilog
+        assert "exit codes: 0 " in text and "2 bad input" in text and "130 interrupted" in text, sub
 
 
 def test_cli_parser_builds_without_torch_and_fails_loudly():
