@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     Path(args.img_dir).mkdir(parents=True, exist_ok=True)
     for p in photos:
         t0 = time.perf_counter()
-        target = load_target(p, max_size=opts.max_size)
+        target = load_target(p, max_size=opts.max_size, kind="photo")  # the EXR panorama too: a photo
         res = fit(target, opts, outdir=(Path(args.keep) / p.stem) if args.keep else None, progress=False)
         dt = time.perf_counter() - t0
         m, s = res.metrics, res.state
