@@ -133,13 +133,6 @@ def _atomic_write(path: str | os.PathLike, what: str, write: Callable[[io.Buffer
     return p
 
 
-def _remove_quietly(tmp: str) -> None:
-    try:
-        os.unlink(tmp)
-    except OSError:
-        pass
-
-
 def _existing(path: str | os.PathLike, what: str) -> pathlib.Path:
     p = pathlib.Path(path)
     if not p.is_file():

@@ -48,12 +48,6 @@ def scene_dict(metaballs_file: str, balls: Metaballs, resolution: int = 96) -> d
     }
 
 
-def _write_text_atomic(path: pathlib.Path, text: str) -> None:
-    from cloudfit.fsutil import write_atomic
-
-    write_atomic(path, text)
-
-
 def model_command(cloud_type: str, seed: int, output: str, n_balls: int | None = None, levels: int | None = None,
                   flat_bottom: float | None = None) -> pathlib.Path:
     """Grow a cloud of ``cloud_type`` with ``seed`` and write the scene TOML ``output`` and
@@ -78,7 +72,9 @@ def model_command(cloud_type: str, seed: int, output: str, n_balls: int | None =
     header = (f"# cloudfit model --type {cloud_type} --seed {seed}: {len(balls)} metaballs (km), "
               f"Nishita et al. 1996 section 4 growth\n")
     try:
-        _write_text_atomic(out, header + text)
+        from cloudfit.fsutil import write_atomic
+
+        write_atomic(out, header + text)
     except OSError as e:
         raise GridWriteError(f"{out}: cannot write the scene TOML ({e.strerror or e}); "
                              "choose a writable directory") from e

@@ -47,9 +47,10 @@ GEOMETRIES = ("front", "side", "behind")
 SKIES = {"dim": [0.01, 0.015, 0.03], "bright": [0.06, 0.09, 0.16]}
 
 
-def view_optical_depth(scene_dict: dict) -> tuple[np.ndarray, float]:
-    """(tau per pixel along the camera rays, median over alpha > 0.5) of a scene's density."""
-    st = build_scene(parse_scene(scene_dict), dtype=torch.float64)
+def view_optical_depth(scene_dict: dict, view: int = 0) -> tuple[np.ndarray, float]:
+    """(tau per pixel along the camera rays, median over alpha > 0.5) of a scene's density, seen
+    by its camera (``view``: the i-th ``[[camera]]`` of a scene with several)."""
+    st = build_scene(parse_scene(scene_dict).view(view), dtype=torch.float64)
     with torch.no_grad():
         res = render(st.density, st.medium, st.sun, st.sky, st.camera, RenderSettings(first_order="midpoint"),
                      st.ray_hull())

@@ -67,16 +67,9 @@ def cameras(size: int) -> list:
 
 
 def view_tau(sd: dict, view: int = 0) -> tuple[np.ndarray, float]:
-    from cloudfit.scene import build_scene, parse_scene
-    from forward.render import RenderSettings, render
+    from acceptance_targets import view_optical_depth
 
-    st = build_scene(parse_scene(sd).view(view), dtype=torch.float64)
-    with torch.no_grad():
-        res = render(st.density, st.medium, st.sun, st.sky, st.camera, RenderSettings(first_order="midpoint"),
-                     st.ray_hull())
-    tau = -np.log(np.clip(res.transmittance.double().numpy(), 1e-300, 1.0))
-    sel = tau > np.log(2.0)
-    return tau, float(np.median(tau[sel])) if sel.any() else 0.0
+    return view_optical_depth(sd, view)
 
 
 def scene_for(seed: int, size: int) -> dict:

@@ -384,10 +384,11 @@ class _ImplicitSolve(torch.autograd.Function):
 
     @staticmethod
     def _differentiable_backward(T, opts, shape, x, params, grad_x, needs):
-        def transposed(v, *p):  # T^T v: linear in v, differentiable in v and p
+        def transposed(v, *p):  # T^T v: linear in v, differentiable in v and p when grad mode is on
+            keep_graph = torch.is_grad_enabled()  # off inside the adjoint's GMRES: no graph per iteration
             with torch.enable_grad():
                 z = torch.zeros(shape, dtype=v.dtype, device=v.device, requires_grad=True)
-                (gv,) = torch.autograd.grad(T(z, *p), z, v, create_graph=True)
+                (gv,) = torch.autograd.grad(T(z, *p), z, v, create_graph=keep_graph)
             return gv
 
         lam = _ImplicitSolve.apply(grad_x.contiguous(), transposed, dict(opts), *params)

@@ -27,7 +27,20 @@ def test_tutorial_runs_and_recovers_what_it_rendered(tmp_path):
     out = proc.stdout
     assert "(24, 32, 3) float64" in out
     grad = float(re.search(r"d mean / d g = ([-+0-9.]+)", out).group(1))
-    assert grad < 0  # more forward scattering sends less sunlight back towards this camera
+    # the printed derivative is the true one: central difference of the same render in float64
+    import torch
+
+    import cloudfit
+
+    scene = cloudfit.Scene.from_preset("cumulus").with_camera(width=32, height=24)
+
+    def mean(g):
+        out = cloudfit.render(scene, g=torch.tensor(g, dtype=torch.float64), dtype=torch.float64,
+                              multiple_scattering="diffusion")
+        return float(out.radiance.mean())
+
+    fd = (mean(0.8 + 1e-4) - mean(0.8 - 1e-4)) / 2e-4
+    assert abs(fd) > 1e-3 and grad == pytest.approx(fd, abs=6e-5)  # printed to 4 decimals
     g_fit, g_true = map(float, re.search(r"g = ([0-9.]+) \(truth ([0-9.]+)\)", out).groups())
     assert abs(g_fit - g_true) < 0.03, out
     rmse = float(re.search(r"cloud rel RMSE ([0-9.]+)%", out).group(1))

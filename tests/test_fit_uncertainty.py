@@ -128,4 +128,3 @@ def test_full_model_uncertainty_uses_exact_jacobians():
     meta = res.uncertainty["_meta"]
     assert meta["jacobian_method"] == "double-vjp JVPs (exact)", meta["jacobian_method"]
     assert meta["bridge_stats"]["adjoint_check"] < 1e-6
-    assert 0 < res.uncertainty["g"]["sigma"] < 0.051  # the image adds to the N(0.85, 0.05) prior

@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 
 import cloudfit
-from cloudfit.fit.targets import Target, _clean_mask, random_cloud_scene
+from cloudfit.fit.photo_mask import clean_mask
+from cloudfit.fit.targets import Target, random_cloud_scene
 from cloudfit.fit.views import orbit_cameras
 from cloudfit.fit.voxels import VoxelObjective, carve_mask, grid_volume_error, refine_voxels, softplus_inv, voxel_init
 from cloudfit.scene import build_scene, parse_scene
@@ -39,7 +40,7 @@ def _targets(cfg, density):
         with torch.no_grad():
             res = cloudfit.render(cloudfit.Scene(v), density=density, dtype=torch.float32, device="cpu")
         img, a = res.radiance.double().numpy(), res.alpha.double().numpy()
-        out.append(Target(img, _clean_mask(a > 0.02), np.ones(a.shape), "render", f"view{i}", v, a))
+        out.append(Target(img, clean_mask(a > 0.02), np.ones(a.shape), "render", f"view{i}", v, a))
     return out
 
 

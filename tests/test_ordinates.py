@@ -101,23 +101,31 @@ def test_gmres_and_adjoint_solve():
     torch.testing.assert_close(h, lam[:, None] * Minv[:, 0][None, :], atol=1e-9, rtol=1e-7)
 
 
+def _two_ball_scene(resolution: int, pixels: int):
+    """Two metaballs (centres km, radii km, densities), their grid spec at ``resolution`` voxels
+    along the longest axis and a square camera of ``pixels`` px 2 km away: the gradient checks' scene."""
+    from forward.camera import PinholeCamera
+    from forward.metaballs import grid_spec_for_metaballs
+
+    c = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.1, 0.1]], dtype=D)
+    r = torch.tensor([0.35, 0.25], dtype=D)
+    d = torch.tensor([1.0, 0.8], dtype=D)
+    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D),
+                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, pixels, pixels)
+    return c, r, d, grid_spec_for_metaballs(c, r, resolution), cam
+
+
 def test_render_with_discrete_ordinates_gradcheck():
     """float64 gradcheck of the orders >= 2 through the whole render (voxelise -> sun sweep ->
     delta-M -> ordinates solve with its adjoint -> scaled camera march) in centres, extinction,
     albedo, g and the sun direction (of a weighted sum of the pixels: one adjoint solve per check).
     Second derivatives: ``test_render_with_discrete_ordinates_gradgradcheck``."""
-    from forward.camera import PinholeCamera
     from forward.grid import DensityGrid
     from forward.lights import ConstantSky, Sun
-    from forward.metaballs import grid_spec_for_metaballs, voxelize_metaballs
+    from forward.metaballs import voxelize_metaballs
     from forward.render import RenderSettings, render
 
-    c = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.1, 0.1]], dtype=D)
-    r = torch.tensor([0.35, 0.25], dtype=D)
-    d = torch.tensor([1.0, 0.8], dtype=D)
-    spec = grid_spec_for_metaballs(c, r, 6)
-    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D),
-                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 3, 3)
+    c, r, d, spec, cam = _two_ball_scene(6, 3)
     settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=2,
                               ordinates_tol=1e-10, ms_downsample=1)
 
@@ -140,19 +148,13 @@ def test_render_with_discrete_ordinates_gradgradcheck():
     """float64 gradgradcheck through the whole render with the sun's and the sky's orders >= 2 in
     the ordinates solve, in extinction, albedo and g: the adjoint's backward is itself
     differentiable (a JVP by the double-VJP trick, Hessian-vector products)."""
-    from forward.camera import PinholeCamera
     from forward.grid import DensityGrid
     from forward.lights import ConstantSky, Sun
-    from forward.metaballs import grid_spec_for_metaballs, voxelize_metaballs
+    from forward.metaballs import voxelize_metaballs
     from forward.render import RenderSettings, render
 
-    c = torch.tensor([[0.0, 0.0, 0.0], [0.25, 0.1, 0.1]], dtype=D)
-    r = torch.tensor([0.35, 0.25], dtype=D)
-    d = torch.tensor([1.0, 0.8], dtype=D)
-    spec = grid_spec_for_metaballs(c, r, 5)
+    c, r, d, spec, cam = _two_ball_scene(5, 2)
     grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
-    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D),
-                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 2, 2)
     settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=2,
                               ordinates_tol=1e-11, ms_downsample=1, sky_elements=6)
     sun_dir = torch.tensor([0.4, -0.5, 0.77], dtype=D)

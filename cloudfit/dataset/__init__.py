@@ -64,7 +64,7 @@ from cloudfit.dataset.store import (
     write_manifest, _config_without_count as _config_without_count, _dataset_lock as _dataset_lock,
     _dataset_record as _dataset_record, _fsync_dir as _fsync_dir, _is_ours as _is_ours,
     _is_sample_name as _is_sample_name, _manifest_row as _manifest_row, _quick_check as _quick_check,
-    _sha256_file as _sha256_file, _write_atomic as _write_atomic, _write_parquet as _write_parquet,
+    _sha256_file as _sha256_file, _write_parquet as _write_parquet,
 )
 from cloudfit.dataset.runners import (
     DatasetError, InProcessRunner, ProcessPoolRunner, RayRunner, Runner, default_workers, make_runner,

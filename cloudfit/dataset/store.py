@@ -22,6 +22,7 @@ from cloudfit.dataset.config import DatasetConfig, parse_config
 from cloudfit.dataset.sample import SAMPLE_FILES, SampleFiles, _json_bytes, code_version, render_sample_files
 from cloudfit.dataset.sampling import ID_DIGITS, sample_id
 from cloudfit.errors import CloudfitInputError
+from cloudfit.fsutil import write_atomic
 
 FORMAT_VERSION = 1
 
@@ -103,12 +104,6 @@ def _dataset_record(cfg: DatasetConfig) -> dict:
             "layout": "samples/<id>/ with id = index zero-padded to 7 digits; manifest.jsonl lists them in index order"}
 
 
-def _write_atomic(path: Path, data: bytes, fsync: bool = True) -> None:
-    from cloudfit.fsutil import write_atomic
-
-    write_atomic(path, data, fsync=fsync)
-
-
 def _config_without_count(d: dict) -> dict:
     d = json.loads(json.dumps(d))
     d.get("dataset", {}).pop("num_samples", None)
@@ -157,7 +152,7 @@ def prepare_output(out_dir: str | os.PathLike, cfg: DatasetConfig, allow_code_ch
             rec["code_version_resumed_with"] = code_version()
     data = _json_bytes(rec)
     if not meta.exists() or meta.read_bytes() != data:
-        _write_atomic(meta, data)
+        write_atomic(meta, data)
     return root
 
 
@@ -253,7 +248,7 @@ def write_manifest(root: Path, num_samples: int, fsync: bool = True) -> Path:
     _fault("before_manifest")
     path = root / "manifest.jsonl"
     _write_parquet(root, rows, fsync)
-    _write_atomic(path, text.encode("utf-8"), fsync)  # last: a present manifest.jsonl means a complete dataset
+    write_atomic(path, text, fsync=fsync)  # last: a present manifest.jsonl means a complete dataset
     return path
 
 
@@ -277,7 +272,7 @@ def _write_parquet(root: Path, rows: list[dict], fsync: bool) -> None:
             cols[k].append(r["labels"].get(k))
     buf = io.BytesIO()
     pq.write_table(pa.table(cols), buf, compression="zstd")
-    _write_atomic(root / "manifest.parquet", buf.getvalue(), fsync)
+    write_atomic(root / "manifest.parquet", buf.getvalue(), fsync=fsync)
 
 
 def read_manifest(root: str | os.PathLike) -> list[dict]:

@@ -30,7 +30,7 @@ import numpy as np
 
 from forward.colour import luminance
 
-__all__ = ["photo_masks"]
+__all__ = ["clean_mask", "photo_masks"]
 
 
 def _design(h: int, w: int, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
@@ -50,7 +50,9 @@ def _fit_field(values: np.ndarray, sel: np.ndarray) -> np.ndarray:
     return (_design(h, w, gy.ravel().astype(float), gx.ravel().astype(float)) @ coef).reshape(h, w)
 
 
-def _clean(mask: np.ndarray, min_fraction: float = 1e-3) -> np.ndarray:
+def clean_mask(mask: np.ndarray, min_fraction: float = 1e-3) -> np.ndarray:
+    """``mask`` without connected blobs smaller than ``min_fraction`` of the image (at least 4 px),
+    holes filled (the project's one mask cleaner: photos, renders, multi-view targets)."""
     from scipy import ndimage
 
     min_size = max(4, int(min_fraction * mask.size))
@@ -84,7 +86,8 @@ def photo_masks(img: np.ndarray, *, core_contrast: float = 0.3, base_reach: floa
     h, w = img.shape[:2]
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     nbr = (b - r) / np.maximum(b + r, 1e-6)
-    lum = np.maximum(luminance(img), 1e-6 * max(float(luminance(img).max()), 1e-12))
+    lum = luminance(img)
+    lum = np.maximum(lum, 1e-6 * max(float(lum.max()), 1e-12))  # log-safe at black pixels
     loglum = np.log(lum)
     try:
         thr = float(threshold_otsu(nbr))
@@ -103,7 +106,7 @@ def photo_masks(img: np.ndarray, *, core_contrast: float = 0.3, base_reach: floa
     if seeded_from.startswith("top rows"):
         rough = float(np.std(loglum[seeds] - _fit_field(loglum, seeds)[seeds]))
         if rough > 0.5 * tol_l:  # the top rows are not a smooth sky either (grey texture, all cloud):
-            cloud = _clean(np.ones((h, w), bool))  # no sky to model; check_photo_content asks for --mask
+            cloud = clean_mask(np.ones((h, w), bool))  # no sky to model; check_photo_content asks for --mask
             info = dict(method="no sky found (no blue pixels, top rows not smooth)", threshold=thr,
                         seeds=seeded_from, top_rows_roughness=rough, sky_fraction=0.0,
                         cloud_fraction=1.0, ignore_fraction=0.0)
@@ -129,10 +132,10 @@ def photo_masks(img: np.ndarray, *, core_contrast: float = 0.3, base_reach: floa
             ground |= np.isin(lab, wide)
         sky = (seeds | explained) & ~ground
     core = (loglum > m_l + np.log(1.0 + core_contrast)) & ~ground
-    core = _clean(core, 2e-4)
+    core = clean_mask(core, 2e-4)
     reach = max(1, int(round(base_reach * min(h, w))))
     near = ndimage.binary_dilation(core, iterations=reach)
-    cloud = _clean(core | (~sky & ~ground & near))
+    cloud = clean_mask(core | (~sky & ~ground & near))
     cloud &= ~ground
     info = dict(method="smooth sky model (quadratic in position) + brightness cores + bottom-connected ground",
                 threshold=thr, seeds=seeded_from, sky_luminance=float(np.exp(np.median(loglum[sky]))) if sky.any() else 0.0,

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from cloudfit.errors import CloudfitInputError
-from cloudfit.fit.photo_mask import photo_masks  # noqa: F401  (cloudfit.fit.targets.photo_masks)
+from cloudfit.fit.photo_mask import clean_mask, photo_masks  # noqa: F401  (photo_masks: re-exported)
 from forward.colour import luminance
 
 if TYPE_CHECKING:
@@ -88,25 +88,12 @@ def area_downsample(img: np.ndarray, max_size: int) -> tuple[np.ndarray, int]:
     return x, f
 
 
-def _clean_mask(mask: np.ndarray) -> np.ndarray:
-    from scipy import ndimage
-
-    min_size = max(4, int(1e-3 * mask.size))
-    lab, n = ndimage.label(mask)
-    if n:
-        sizes = ndimage.sum(mask, lab, range(1, n + 1))
-        keep = np.zeros(n + 1, bool)
-        keep[1:] = sizes >= min_size
-        mask = keep[lab]
-    return ndimage.binary_fill_holes(mask)
-
-
 def render_mask_from_image(img: np.ndarray) -> tuple[np.ndarray, dict]:
     """Cloud mask of a render without alpha: colour distance from the border's median (the sky)."""
     border = np.concatenate([img[0], img[-1], img[:, 0], img[:, -1]], 0)
     sky = np.median(border, 0)
     dist = np.linalg.norm(img - sky, axis=-1) / max(float(np.linalg.norm(sky)), 1e-6)
-    return _clean_mask(dist > 0.1), dict(method="distance from border sky colour > 10 %", sky=sky.tolist())
+    return clean_mask(dist > 0.1), dict(method="distance from border sky colour > 10 %", sky=sky.tolist())
 
 
 def read_mask_file(path: str | Path, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -229,7 +216,7 @@ def load_target(path: str | Path, scene: str | Path | SceneConfig | None = None,
                                      expected=f"{cfg.camera.width}x{cfg.camera.height}",
                                      got=f"{img.shape[1]}x{img.shape[0]}", fix="render the target with this scene")
         if alpha is not None:
-            cloud = _clean_mask(alpha > 0.02)
+            cloud = clean_mask(alpha > 0.02)
             info["mask"] = dict(method="EXR alpha > 0.02")
         else:
             cloud, minfo = render_mask_from_image(img)
@@ -329,7 +316,7 @@ def render_scene_target(scene_dict: dict, name: str = "synthetic") -> Target:
         res = render(st.density, st.medium, st.sun, st.sky, st.camera, st.settings, st.ray_hull())
     img = res.radiance.double().numpy()
     alpha = res.alpha.double().numpy()
-    cloud = _clean_mask(alpha > 0.02)
+    cloud = clean_mask(alpha > 0.02)
     truth = dict(n_balls=len(scene_dict["density"]["metaballs"]), g=scene_dict["medium"]["g"],
                  albedo=scene_dict["medium"]["albedo"], extinction_scale=scene_dict["medium"]["extinction_scale"],
                  metaballs=scene_dict["density"]["metaballs"])

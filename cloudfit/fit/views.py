@@ -171,12 +171,17 @@ def density_volume_error(fitted_balls, true_balls, extinction_fit: float, extinc
     with torch.no_grad():
         bf = float(extinction_fit) * voxelize_metaballs(cf, rf, df, spec) if cf.shape[0] else None
         bt = float(extinction_true) * voxelize_metaballs(ct, rt, dt, spec)
-    if bf is None:
-        bf = torch.zeros_like(bt)
-    sel = (bf > 0) | (bt > 0)
-    diff = (bf - bt)[sel]
-    return dict(rel_rmse=float(diff.norm() / bt[sel].norm().clamp_min(1e-30)),
-                bias=float(diff.sum() / bt.sum().clamp_min(1e-30)), voxels=int(sel.sum()), resolution=int(resolution))
+    return field_error(torch.zeros_like(bt) if bf is None else bf, bt, resolution)
+
+
+def field_error(fitted: torch.Tensor, true: torch.Tensor, resolution: int) -> dict:
+    """Relative RMSE and bias of a fitted extinction field (1/km) against the truth's, both sampled
+    on the same voxels: dict(rel_rmse = ||b_fit - b_true|| / ||b_true|| over the voxels where either
+    is non-zero, bias = sum(b_fit - b_true) / sum(b_true), voxels, resolution)."""
+    sel = (fitted > 0) | (true > 0)
+    diff = (fitted - true)[sel]
+    return dict(rel_rmse=float(diff.norm() / true[sel].norm().clamp_min(1e-30)),
+                bias=float(diff.sum() / true.sum().clamp_min(1e-30)), voxels=int(sel.sum()), resolution=int(resolution))
 
 
 def render_scene_views(scene_dict: dict, name: str = "synthetic") -> list:

@@ -335,7 +335,6 @@ def grid_volume_error(fitted: DensityGrid, true, extinction_fit: float, extincti
             bt = float(extinction_true) * sample_grid(true.values.detach().cpu().double(), true.spec, pts)
         else:
             bt = float(extinction_true) * voxelize_metaballs(ct, rt, dt, spec)
-    sel = (bf > 0) | (bt > 0)
-    diff = (bf - bt)[sel]
-    return dict(rel_rmse=float(diff.norm() / bt[sel].norm().clamp_min(1e-30)),
-                bias=float(diff.sum() / bt.sum().clamp_min(1e-30)), voxels=int(sel.sum()), resolution=int(resolution))
+    from cloudfit.fit.views import field_error
+
+    return field_error(bf, bt, resolution)
