@@ -8,9 +8,10 @@
     cloudfit.render(scene, g=g, dtype=torch.float64).radiance.mean().backward()   # d mean / d g
 
 ``render`` applies the metaballs' ray hull itself (a render without it marches empty space and is
-slightly different). Fields that accept tensors for gradients: ``g``, ``albedo``,
-``extinction_scale`` (scalars, any shape-() tensor) and ``density`` (a (nx, ny, nz) tensor replacing
-the scene's voxel grid on the same box; the ray hull is then not applied, since the balls no longer
+slightly different). Fields that accept tensors for gradients (their types say so:
+``float | Scalar``, ``Volume``, see ``forward.types``): ``g``, ``albedo``, ``extinction_scale``
+(scalars: a number or any shape-() tensor) and ``density`` (a (nx, ny, nz) tensor replacing the
+scene's voxel grid on the same box; the ray hull is then not applied, since the balls no longer
 describe the cloud). Every other keyword is a ``[render]`` setting (``multiple_scattering``,
 ``sky_elements``, ``first_order``, ...), validated as in a scene file.
 """
@@ -19,11 +20,16 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from cloudfit.errors import CloudfitInputError
+from forward.render import RenderResult
+from forward.types import Scalar, Volume
+
+if TYPE_CHECKING:
+    from cloudfit.scene import SceneTensors
 
 __all__ = ["Scene", "render"]
 
@@ -35,7 +41,7 @@ class Scene:
     config: Any
 
     @staticmethod
-    def from_preset(name: str) -> "Scene":
+    def from_preset(name: str) -> Scene:
         """A built-in scene: ``cloudfit.presets.PRESETS`` (e.g. "cumulus")."""
         from cloudfit.presets import preset
         from cloudfit.scene import parse_scene
@@ -43,14 +49,14 @@ class Scene:
         return Scene(parse_scene(preset(name), file=f"preset:{name}"))
 
     @staticmethod
-    def load(path: str | Path) -> "Scene":
+    def load(path: str | Path) -> Scene:
         """A scene TOML file (docs/scene-format.md)."""
         from cloudfit.scene import load_scene
 
         return Scene(load_scene(path))
 
     @staticmethod
-    def from_dict(data: dict, base_dir: str | Path | None = None) -> "Scene":
+    def from_dict(data: dict, base_dir: str | Path | None = None) -> Scene:
         from cloudfit.scene import parse_scene
 
         return Scene(parse_scene(data, file="<dict>", base_dir=Path(base_dir) if base_dir else None))
@@ -58,7 +64,7 @@ class Scene:
     def to_dict(self) -> dict:
         return self.config.to_dict()
 
-    def _with(self, section: str, **values) -> "Scene":
+    def _with(self, section: str, **values) -> Scene:
         from cloudfit.scene import parse_scene
 
         d = self.to_dict()
@@ -70,38 +76,42 @@ class Scene:
             d["sun"].pop("azimuth_deg", None)
         return Scene(parse_scene(d, file=self.config.source, base_dir=self.config.base_dir))
 
-    def with_camera(self, **values) -> "Scene":
+    def with_camera(self, **values) -> Scene:
         """E.g. ``with_camera(width=320, height=240, fov_deg=40)``."""
         return self._with("camera", **values)
 
-    def with_sun(self, **values) -> "Scene":
+    def with_sun(self, **values) -> Scene:
         return self._with("sun", **values)
 
-    def with_medium(self, **values) -> "Scene":
+    def with_medium(self, **values) -> Scene:
         return self._with("medium", **values)
 
-    def with_render(self, **values) -> "Scene":
+    def with_render(self, **values) -> Scene:
         return self._with("render", **values)
 
-    def tensors(self, device: str | torch.device | None = None, dtype: torch.dtype | None = None):
-        """``cloudfit.scene.SceneTensors`` (grid, medium, sun, sky, camera, settings)."""
+    def tensors(self, device: str | torch.device | None = None, dtype: torch.dtype | None = None) -> SceneTensors:
+        """``cloudfit.scene.SceneTensors`` (grid, medium, sun, sky, camera, settings): the density
+        values (nx, ny, nz), the medium's scalars as 0-d tensors, sun direction and irradiance (3,)
+        each."""
         from cloudfit.scene import build_scene
 
         return build_scene(self.config, device=device, dtype=dtype)
 
 
 def render(scene: Scene | str | Path, *, device: str | torch.device | None = None, dtype: torch.dtype | None = None,
-           g: torch.Tensor | float | None = None, albedo: torch.Tensor | float | None = None,
-           extinction_scale: torch.Tensor | float | None = None, density: torch.Tensor | None = None,
-           **render_settings):
+           g: float | Scalar | None = None, albedo: float | Scalar | None = None,
+           extinction_scale: float | Scalar | None = None, density: Volume | None = None,
+           **render_settings) -> RenderResult:
     """Render a scene; returns ``forward.render.RenderResult`` (``radiance`` (H, W, 3), ``alpha``,
-    ``transmittance``, ``depth`` (H, W), ``components``, ``timings``, ``info``; ``numpy()``).
+    ``transmittance``, ``depth`` (H, W), ``components`` ((H, W, 3) each), ``timings``, ``info``;
+    ``numpy()``), with H, W the camera's height and width.
 
     Args:
         scene: a ``Scene``, or a path to a scene TOML.
         device, dtype: default the scene's ``[render]`` device / dtype.
-        g, albedo, extinction_scale: replace the medium's (tensors keep their gradients).
-        density: (nx, ny, nz) tensor replacing the voxel grid (same box).
+        g, albedo, extinction_scale: replace the medium's; numbers or 0-d tensors (tensors keep
+            their gradients).
+        density: (nx, ny, nz) tensor replacing the voxel grid (same box and shape; differentiable).
         **render_settings: ``[render]`` keys, validated like a scene file's.
     """
     from forward.grid import DensityGrid

@@ -75,14 +75,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 
 from forward import colour
+from forward.lights import Sun
 from forward.phase import phase_function, rayleigh
 from forward.safe import safe_sqrt
+from forward.types import RGB, Float, Points, Tensor, Vector3
+
+#: a number or a tensor broadcasting against the directions' leading shape (altitudes, distances, km)
+Broadcast = float | Float[Tensor, "*#batch"]
+#: a direction given as a tensor (..., 3) or as numbers (normalised by the functions that take it)
+DirectionLike = Float[Tensor, "*#batch 3"] | Sequence[float]
 
 # Ozone absorption cross-section, m^2, mean over [360 + 10 i, 370 + 10 i) nm (Bruneton 2017 demo.cc,
 # from http://www.iup.uni-bremen.de/gruppen/molspec/databases/referencespectra/o3spectra2011/, 233 K).
@@ -197,7 +205,7 @@ class Atmosphere:
                 self._cache[key] = fn()
         return self._cache[key]
 
-    def wavelengths(self, dtype=None, device=None) -> torch.Tensor:
+    def wavelengths(self, dtype=None, device=None) -> Float[Tensor, " L"]:
         """The sample wavelengths (nm), (L,): nodes (``linear`` scheme) or band centres (``band``)."""
         if self.spectral_scheme == "linear":
             return colour.node_wavelengths(self.num_wavelengths, dtype, device)
@@ -208,20 +216,21 @@ class Atmosphere:
         e = colour.band_edges(self.num_wavelengths, torch.float64)
         return (0.5 * (e[1:] + e[:-1])).to(dtype=dtype or torch.get_default_dtype(), device=device)
 
-    def rayleigh_scattering(self, wavelengths_nm: torch.Tensor) -> torch.Tensor:
-        """Sea-level Rayleigh scattering coefficient, km^-1."""
+    def rayleigh_scattering(self, wavelengths_nm: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+        """Sea-level Rayleigh scattering coefficient, km^-1, at wavelengths (nm) of any shape."""
         return self.rayleigh_coefficient * (wavelengths_nm / 1000.0) ** -4
 
-    def mie_extinction(self, wavelengths_nm: torch.Tensor) -> torch.Tensor:
-        """Sea-level Mie extinction coefficient, km^-1."""
+    def mie_extinction(self, wavelengths_nm: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+        """Sea-level Mie extinction coefficient, km^-1, at wavelengths (nm) of any shape."""
         return self.mie_extinction_km * (wavelengths_nm / 550.0) ** -self.mie_angstrom_alpha
 
-    def mie_scattering(self, wavelengths_nm: torch.Tensor) -> torch.Tensor:
-        """Sea-level Mie scattering coefficient, km^-1."""
+    def mie_scattering(self, wavelengths_nm: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+        """Sea-level Mie scattering coefficient, km^-1, at wavelengths (nm) of any shape."""
         return self.mie_single_scattering_albedo * self.mie_extinction(wavelengths_nm)
 
-    def ozone_absorption(self, wavelengths_nm: torch.Tensor) -> torch.Tensor:
-        """Ozone absorption coefficient at the profile's peak, km^-1 (0 when ozone is off)."""
+    def ozone_absorption(self, wavelengths_nm: Float[Tensor, " L"]) -> Float[Tensor, " L"]:
+        """Ozone absorption coefficient at the profile's peak, km^-1 (0 when ozone is off), at
+        wavelengths (L,) nm."""
         if not self.ozone:
             return torch.zeros_like(wavelengths_nm)
         n = len(OZONE_CROSS_SECTION_10NM)
@@ -253,16 +262,16 @@ class Atmosphere:
 
         return self._cached("coefficients", dtype, device, build)
 
-    def to_rgb(self, spectral_factor: torch.Tensor) -> torch.Tensor:
+    def to_rgb(self, spectral_factor: Float[Tensor, "*batch L"]) -> Float[Tensor, "*batch 3"]:
         """RGB (..., 3) of a per-unit-TOA-irradiance spectral factor (..., L) (see module doc)."""
         w = self._coefficients(spectral_factor.dtype, spectral_factor.device)["weights"]
         return spectral_factor @ w
 
-    def to_spectral(self, spectral_factor: torch.Tensor) -> torch.Tensor:
+    def to_spectral(self, spectral_factor: Float[Tensor, "*batch L"]) -> Float[Tensor, "*batch L"]:
         """Absolute spectrum (W m^-2 [sr^-1] nm^-1) of a per-unit-TOA-irradiance factor (..., L)."""
         return spectral_factor * self._coefficients(spectral_factor.dtype, spectral_factor.device)["solar"]
 
-    def densities(self, altitude_km: torch.Tensor) -> torch.Tensor:
+    def densities(self, altitude_km: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch 3"]:
         """Relative densities (Rayleigh, Mie, ozone) at altitudes (...) km, (..., 3)."""
         h = altitude_km.clamp(min=0.0)
         d_r = torch.exp(-h / self.rayleigh_scale_height_km)
@@ -306,9 +315,10 @@ class Atmosphere:
         r = torch.sqrt(R * R + c)
         return r, c / (r + R)
 
-    def sun_visibility(self, c: torch.Tensor, mu_s: torch.Tensor) -> torch.Tensor:
+    def sun_visibility(self, c: Float[Tensor, "*batch"], mu_s: Float[Tensor, "*#batch"]) -> Float[Tensor, "*batch"]:
         """Visible fraction of the sun's disc above the planet's horizon at points with c = r^2 - R^2
-        and sun-zenith cosine mu_s: a smooth step of width +- sun radius around the horizon."""
+        (km^2) and sun-zenith cosine mu_s (broadcast shapes): a smooth step of width +- sun radius
+        around the horizon."""
         r, _ = self._radius_terms(c)
         rho = safe_sqrt(c.clamp(min=0.0))
         mu_h = -rho / r
@@ -338,11 +348,13 @@ class Atmosphere:
         w[-1] = 1.0
         return (dens * w[:, None]).sum(-2) * (d / (3.0 * n))[..., None]
 
-    def column_densities(self, altitude_km, mu, steps: int = 256) -> torch.Tensor:
+    def column_densities(self, altitude_km: float | Float[Tensor, "..."], mu: float | Float[Tensor, "..."],
+                         steps: int = 256) -> Float[Tensor, "... 3"]:
         """Column densities (Rayleigh, Mie, ozone), km, from the altitude along a ray of zenith cosine
-        ``mu`` to the top of the atmosphere (the ground ignored), (..., 3). Optical depth of a species
-        = its sea-level (peak, for ozone) coefficient x its column; vertically from the ground the
-        Rayleigh column is H_R (1 - exp(-60 km / H_R)) = 7.9955 km."""
+        ``mu`` to the top of the atmosphere (the ground ignored), (..., 3) for the broadcast shape
+        (...) of the two. Optical depth of a species = its sea-level (peak, for ozone) coefficient x
+        its column; vertically from the ground the Rayleigh column is H_R (1 - exp(-60 km / H_R)) =
+        7.9955 km."""
         mu = torch.as_tensor(mu, dtype=torch.get_default_dtype()) if not torch.is_tensor(mu) else mu
         h = torch.as_tensor(altitude_km, dtype=mu.dtype, device=mu.device)
         return self._columns_exact(h, mu, steps)
@@ -391,9 +403,11 @@ class Atmosphere:
         out = F.grid_sample(lut, grid, mode="bilinear", padding_mode="border", align_corners=True)
         return out[0, :, 0].T.reshape(*shape, 3)
 
-    def transmittance_to_space(self, altitude_km, direction: torch.Tensor, spectral: bool = True) -> torch.Tensor:
-        """Spectral transmittance (..., L) from altitude(s) along direction(s) (..., 3) to space;
-        0 where the ray hits the ground. With ``spectral=False``: the sun-weighted RGB transmittance."""
+    def transmittance_to_space(self, altitude_km: Broadcast, direction: DirectionLike,
+                               spectral: bool = True) -> Float[Tensor, "*batch L"] | Float[Tensor, "*batch 3"]:
+        """Spectral transmittance (..., L) from altitude(s) (km) along direction(s) (..., 3) to space;
+        0 where the ray hits the ground. With ``spectral=False``: the sun-weighted RGB transmittance
+        (..., 3). (...) is the broadcast shape of the altitudes and the directions' leading dims."""
         if not torch.is_tensor(direction):
             direction = torch.as_tensor(direction, dtype=torch.get_default_dtype())
         dtype, device = direction.dtype, direction.device
@@ -410,7 +424,8 @@ class Atmosphere:
             return t
         return (self.to_rgb(t) / co["weights"].sum(0)).clamp(0.0, 1.0)
 
-    def sun_irradiance_at(self, altitude_km, sun_direction: torch.Tensor, spectral: bool = False) -> torch.Tensor:
+    def sun_irradiance_at(self, altitude_km: Broadcast, sun_direction: DirectionLike,
+                          spectral: bool = False) -> Float[Tensor, "*batch 3"] | Float[Tensor, "*batch L"]:
         """Direct solar irradiance (on a plane normal to the beam) at the altitude: TOA spectrum x
         air transmittance x visible fraction of the disc. RGB (..., 3) (units: TOA sun Y = 1), or the
         absolute spectrum (..., L) in W m^-2 nm^-1 with ``spectral=True``."""
@@ -621,7 +636,7 @@ class Atmosphere:
     def _mie_phase(self, nu: torch.Tensor) -> torch.Tensor:
         return phase_function(nu, self.mie_g, self.mie_phase_model, 0.0)
 
-    def precompute(self, dtype=None, device=None) -> "Atmosphere":
+    def precompute(self, dtype=None, device=None) -> Atmosphere:
         """Build the sun-independent tables now (else on first use)."""
         dtype = dtype or torch.get_default_dtype()
         self._transmittance_lut(dtype, device)
@@ -661,8 +676,10 @@ class Atmosphere:
             parts["iso"].append(iso)
         return {k: torch.cat(v, 0) for k, v in parts.items()}
 
-    def sky_radiance(self, directions: torch.Tensor, sun_direction: torch.Tensor, altitude_km=0.0,
-                     ground_albedo=None, spectral: bool = False, samples: int | None = None) -> torch.Tensor:
+    def sky_radiance(self, directions: Float[Tensor, "*batch 3"] | Sequence[float], sun_direction: Vector3 | Sequence[float],
+                     altitude_km: float | Float[Tensor, ""] = 0.0,
+                     ground_albedo: float | Float[Tensor, ""] | Float[Tensor, " L"] | None = None, spectral: bool = False,
+                     samples: int | None = None) -> Float[Tensor, "*batch 3"] | Float[Tensor, "*batch L"]:
         """Sky radiance seen from ``altitude_km`` (above the ground) in ``directions`` (..., 3), the sun
         disc itself excluded. Below the horizon: the ground's reflected sun and sky light attenuated
         by the air, plus the air's in-scatter. RGB (..., 3) in TOA-sun-Y = 1 units per sr, or the
@@ -676,9 +693,11 @@ class Atmosphere:
         out = self.to_spectral(spec) if spectral else colour.desaturate_to_gamut(self.to_rgb(spec))
         return out.reshape(*lead, out.shape[-1])
 
-    def aerial_perspective(self, eye_altitude_km, directions: torch.Tensor, distances_km, sun_direction: torch.Tensor,
-                           eye_offset_km: torch.Tensor | None = None, samples: int = 32,
-                           spectral: bool = False, ground_albedo=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def aerial_perspective(self, eye_altitude_km: Broadcast, directions: Points, distances_km: Broadcast,
+                           sun_direction: Vector3, eye_offset_km: Float[Tensor, "*#batch 2"] | None = None,
+                           samples: int = 32, spectral: bool = False,
+                           ground_albedo: float | Float[Tensor, ""] | Float[Tensor, " L"] | None = None,
+                           ) -> tuple[Float[Tensor, "*batch C"], Float[Tensor, "*batch C"]]:
         """Air between an eye and scene points (paper eq. 3: I = I_cloud G_a + I_inscatter).
 
         Args:
@@ -689,10 +708,10 @@ class Atmosphere:
             eye_offset_km: optional (..., 2) horizontal (x, y) offset of the eye from the scene
                 origin (only the planet's curvature makes it matter).
         Returns:
-            (transmittance, inscatter): RGB (..., 3) each. The transmittance is the sun-spectrum
+            (transmittance, inscatter): RGB (..., 3) each (C = 3). The transmittance is the sun-spectrum
             weighted mean of the spectral transmittance per channel (clamped to [0, 1]); the
             in-scatter is radiance in TOA-sun-Y = 1 units per sr. With ``spectral=True`` both are
-            spectral (..., L) (transmittance dimensionless, in-scatter in W m^-2 sr^-1 nm^-1).
+            spectral (..., L) (C = L; transmittance dimensionless, in-scatter in W m^-2 sr^-1 nm^-1).
         """
         dirs, sun = _prepare(directions, sun_direction)
         dtype, device = dirs.dtype, dirs.device
@@ -775,7 +794,8 @@ class AtmosphereSky:
     function. Everything is differentiable w.r.t. ``sun_direction`` (through the LUT computation and
     the lookup) and ``ground_albedo``."""
 
-    def __init__(self, sun_direction, altitude_km: float = 0.0, ground_albedo=None,
+    def __init__(self, sun_direction: Vector3 | Sequence[float], altitude_km: float = 0.0,
+                 ground_albedo: float | Float[Tensor, ""] | Float[Tensor, " L"] | None = None,
                  atmosphere: Atmosphere | None = None, lut_size: tuple[int, int] = (64, 64),
                  dtype=None, device=None):
         """``sun_direction`` (3,) towards the sun (its dtype/device are the sky's); ``altitude_km``:
@@ -821,7 +841,7 @@ class AtmosphereSky:
         down = 0.5 - 0.5 * safe_sqrt(((eh - el) / (eh + math.pi / 2)).clamp(min=0.0), eps=0.0)
         return torch.where(el >= eh, up, down)
 
-    def radiance(self, directions: torch.Tensor) -> torch.Tensor:
+    def radiance(self, directions: Points) -> Float[Tensor, "*batch 3"]:
         """Sky radiance RGB (..., 3) in directions (..., 3) (sun disc excluded), interpolated."""
         d = torch.as_tensor(directions, dtype=self.sun_direction.dtype, device=self.sun_direction.device)
         lead = d.shape[:-1]
@@ -843,20 +863,20 @@ class AtmosphereSky:
                + vals[:, 6:9])
         return colour.desaturate_to_gamut(out).reshape(*lead, 3)
 
-    def __call__(self, directions: torch.Tensor) -> torch.Tensor:
+    def __call__(self, directions: Points) -> Float[Tensor, "*batch 3"]:
+        """``radiance(directions)``: the sky as a function (``forward.sky_light.as_radiance_function``)."""
         return self.radiance(directions)
 
-    def sun_irradiance(self) -> torch.Tensor:
+    def sun_irradiance(self) -> RGB:
         """RGB irradiance (3,) of the sun at the sky's altitude (normal to the beam)."""
         return self._sun_irradiance
 
-    def sun(self):
+    def sun(self) -> Sun:
         """A ``forward.lights.Sun`` with this sky's direction and attenuated irradiance."""
-        from forward.lights import Sun
-
         return Sun(direction=self.sun_direction, irradiance=self._sun_irradiance)
 
-    def aerial_perspective(self, eye, directions: torch.Tensor, distances_km, samples: int = 32):
+    def aerial_perspective(self, eye: Float[Tensor, "*#batch 3"] | Sequence[float], directions: Points, distances_km: Broadcast,
+                           samples: int = 32) -> tuple[Float[Tensor, "*batch 3"], Float[Tensor, "*batch 3"]]:
         """(transmittance RGB, in-scatter RGB) (..., 3) for paths from scene position ``eye`` (3,) or
         (..., 3) (km, altitude = z + the atmosphere's ``altitude_offset_km``) along ``directions``
         over ``distances_km``; see ``Atmosphere.aerial_perspective``."""
@@ -878,29 +898,34 @@ def default_atmosphere() -> Atmosphere:
     return _DEFAULT
 
 
-def wavelengths(atmosphere: Atmosphere | None = None, dtype=None, device=None) -> torch.Tensor:
+def wavelengths(atmosphere: Atmosphere | None = None, dtype=None, device=None) -> Float[Tensor, " L"]:
     """Band-centre wavelengths (nm) of the (default) atmosphere, (L,)."""
     return (atmosphere or default_atmosphere()).wavelengths(dtype, device)
 
 
-def transmittance_to_space(altitude_km, direction, atmosphere: Atmosphere | None = None) -> torch.Tensor:
+def transmittance_to_space(altitude_km: Broadcast, direction: DirectionLike,
+                           atmosphere: Atmosphere | None = None) -> Float[Tensor, "*batch L"]:
     """Spectral transmittance (..., L) from the altitude to space along ``direction`` (..., 3)."""
     return (atmosphere or default_atmosphere()).transmittance_to_space(altitude_km, direction)
 
 
-def sun_irradiance_at(altitude_km, sun_direction, atmosphere: Atmosphere | None = None) -> torch.Tensor:
-    """RGB (3,) direct sun irradiance at the altitude (TOA sun Y = 1 units)."""
+def sun_irradiance_at(altitude_km: Broadcast, sun_direction: DirectionLike,
+                      atmosphere: Atmosphere | None = None) -> Float[Tensor, "*batch 3"]:
+    """RGB direct sun irradiance at the altitude (TOA sun Y = 1 units): (3,) for one altitude and one
+    direction (3,), else (..., 3) for their broadcast shape (...)."""
     return (atmosphere or default_atmosphere()).sun_irradiance_at(altitude_km, sun_direction)
 
 
-def sky_radiance(directions, sun_direction, altitude_km=0.0, ground_albedo=None,
-                 atmosphere: Atmosphere | None = None) -> torch.Tensor:
+def sky_radiance(directions: Float[Tensor, "*batch 3"] | Sequence[float], sun_direction: Vector3 | Sequence[float],
+                 altitude_km: float | Float[Tensor, ""] = 0.0,
+                 ground_albedo: float | Float[Tensor, ""] | Float[Tensor, " L"] | None = None,
+                 atmosphere: Atmosphere | None = None) -> Float[Tensor, "*batch 3"]:
     """RGB (..., 3) sky radiance in ``directions`` (..., 3) at the altitude; see ``Atmosphere.sky_radiance``."""
     return (atmosphere or default_atmosphere()).sky_radiance(directions, sun_direction, altitude_km, ground_albedo)
 
 
-def aerial_perspective(eye_altitude_km, directions, distances_km, sun_direction,
-                       atmosphere: Atmosphere | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def aerial_perspective(eye_altitude_km: Broadcast, directions: Points, distances_km: Broadcast, sun_direction: Vector3,
+                       atmosphere: Atmosphere | None = None) -> tuple[Float[Tensor, "*batch 3"], Float[Tensor, "*batch 3"]]:
     """(transmittance RGB (..., 3), in-scatter RGB (..., 3)); see ``Atmosphere.aerial_perspective``."""
     return (atmosphere or default_atmosphere()).aerial_perspective(eye_altitude_km, directions, distances_km,
                                                                   sun_direction)

@@ -8,20 +8,25 @@ from dataclasses import dataclass
 
 import torch
 
+from forward.types import Float, Points, Tensor, Vector3
+
 
 @dataclass
 class PinholeCamera:
-    """Pinhole camera (positions in km, field of view in degrees, size in pixels)."""
+    """Pinhole camera (positions in km, field of view in degrees, size in pixels).
 
-    position: torch.Tensor  # (3,)
-    look_at: torch.Tensor  # (3,)
-    up: torch.Tensor  # (3,)
+    ``position``, ``look_at`` and ``up`` are (3,) tensors; the rays are differentiable in
+    ``position`` and ``look_at`` (a tensor with ``requires_grad`` there gives camera gradients)."""
+
+    position: Vector3
+    look_at: Vector3
+    up: Vector3
     fov_y_deg: float
     width: int
     height: int
 
-    def basis(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(right, true_up, forward) unit vectors of the camera frame."""
+    def basis(self) -> tuple[Vector3, Vector3, Vector3]:
+        """(right, true_up, forward) unit vectors (3,) of the camera frame."""
         forward = self.look_at - self.position
         forward = forward / forward.norm()
         right = torch.linalg.cross(forward, self.up)
@@ -32,7 +37,7 @@ class PinholeCamera:
         true_up = torch.linalg.cross(right, forward)
         return right, true_up, forward
 
-    def generate_rays(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def generate_rays(self) -> tuple[Float[Tensor, "H W 3"], Float[Tensor, "H W 3"]]:
         """Rays through pixel centres: origins and unit directions, each (height, width, 3)."""
         right, up, forward = self.basis()
         dtype, device = self.position.dtype, self.position.device
@@ -45,7 +50,7 @@ class PinholeCamera:
         o = self.position.expand_as(d)
         return o, d
 
-    def project(self, points: torch.Tensor) -> torch.Tensor:
+    def project(self, points: Points) -> Float[Tensor, "*batch 2"]:
         """World points (..., 3) -> continuous pixel coordinates (..., 2) as (x, y), top-left origin."""
         right, up, forward = self.basis()
         rel = points - self.position

@@ -34,14 +34,19 @@ Sources:
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, TypeVar
 
 import torch
+
+from forward.types import Float, Tensor
 
 if TYPE_CHECKING:
     import numpy as np
 
 _RGB = TypeVar("_RGB", torch.Tensor, "np.ndarray")  # luminance keeps the array type
+#: wavelengths (nm): a number, a sequence or a tensor of any shape (flattened to (L,))
+WavelengthsLike = float | Sequence[float] | Float[Tensor, "..."]
 
 # (wavelength nm, xbar, ybar, zbar), CIE 1931 2-deg, CVRL ciexyz31.txt, 360..830 nm every 5 nm.
 CIE1931_2DEG_5NM: tuple[tuple[float, float, float, float], ...] = (
@@ -124,8 +129,8 @@ def _tensor(x, dtype=None, device=None) -> torch.Tensor:
     return torch.as_tensor(x, dtype=dtype or torch.get_default_dtype(), device=device)
 
 
-def interp1d(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, left: float | None = None,
-             right: float | None = None) -> torch.Tensor:
+def interp1d(x: Float[Tensor, " m"], xp: Float[Tensor, " n"], fp: Float[Tensor, " n *rest"], left: float | None = None,
+             right: float | None = None) -> Float[Tensor, " m *rest"]:
     """Linear interpolation of ``fp`` (n, ...) given at increasing ``xp`` (n,) at points ``x`` (m,).
 
     Outside ``[xp[0], xp[-1]]`` the result is ``left`` / ``right`` (default: the end values)."""
@@ -141,7 +146,7 @@ def interp1d(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, left: float | 
     return out
 
 
-def cie_cmf(wavelengths_nm, dtype=None, device=None) -> torch.Tensor:
+def cie_cmf(wavelengths_nm: WavelengthsLike, dtype=None, device=None) -> Float[Tensor, "L 3"]:
     """CIE 1931 2-degree (xbar, ybar, zbar) at the given wavelengths (nm), shape (L, 3); table
     interpolated linearly, 0 outside 360..830 nm."""
     lam = _tensor(wavelengths_nm, dtype, device).reshape(-1)
@@ -154,7 +159,7 @@ def _piecewise_gaussian(lam: torch.Tensor, mu: float, s1: float, s2: float) -> t
     return torch.exp(-0.5 * ((lam - mu) / s) ** 2)
 
 
-def cie_cmf_wyman(wavelengths_nm, dtype=None, device=None) -> torch.Tensor:
+def cie_cmf_wyman(wavelengths_nm: WavelengthsLike, dtype=None, device=None) -> Float[Tensor, "L 3"]:
     """Wyman, Sloan & Shirley (JCGT 2013) multi-lobe fit of the CIE 1931 2-degree CMFs, (L, 3)."""
     lam = _tensor(wavelengths_nm, dtype, device).reshape(-1)
     g = _piecewise_gaussian
@@ -164,13 +169,13 @@ def cie_cmf_wyman(wavelengths_nm, dtype=None, device=None) -> torch.Tensor:
     return torch.stack((x, y, z), -1)
 
 
-def cmf_fit_error() -> torch.Tensor:
+def cmf_fit_error() -> Float[Tensor, "3"]:
     """Max |WSS fit - table| per function on the 5 nm nodes 380..780 nm, (3,) (float64)."""
     lam = torch.arange(380.0, 780.5, 5.0, dtype=torch.float64)
     return (cie_cmf_wyman(lam) - cie_cmf(lam, dtype=torch.float64)).abs().amax(0)
 
 
-def solar_irradiance_toa(wavelengths_nm, dtype=None, device=None) -> torch.Tensor:
+def solar_irradiance_toa(wavelengths_nm: WavelengthsLike, dtype=None, device=None) -> Float[Tensor, " L"]:
     """Extraterrestrial solar spectral irradiance (ASTM G-173 ETR, 10 nm bin means placed at bin
     centres, linear interpolation, end values held constant), W m^-2 nm^-1, shape (L,)."""
     lam = _tensor(wavelengths_nm, dtype, device).reshape(-1)
@@ -180,17 +185,17 @@ def solar_irradiance_toa(wavelengths_nm, dtype=None, device=None) -> torch.Tenso
     return interp1d(lam, centres, values)
 
 
-def xyz_to_linear_srgb_matrix(dtype=None, device=None) -> torch.Tensor:
+def xyz_to_linear_srgb_matrix(dtype=None, device=None) -> Float[Tensor, "3 3"]:
     """The IEC 61966-2-1 matrix M with rgb = M @ xyz, (3, 3)."""
     return _tensor(XYZ_TO_LINEAR_SRGB, dtype, device)
 
 
-def xyz_to_rgb(xyz: torch.Tensor) -> torch.Tensor:
+def xyz_to_rgb(xyz: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 3"]:
     """Linear sRGB from CIE XYZ, (..., 3) -> (..., 3)."""
     return xyz @ xyz_to_linear_srgb_matrix(xyz.dtype, xyz.device).T
 
 
-def rgb_to_xyz(rgb: torch.Tensor) -> torch.Tensor:
+def rgb_to_xyz(rgb: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 3"]:
     """CIE XYZ from linear sRGB, (..., 3) -> (..., 3)."""
     return rgb @ torch.linalg.inv(xyz_to_linear_srgb_matrix(rgb.dtype, rgb.device)).T
 
@@ -201,11 +206,11 @@ def luminance(rgb: _RGB) -> _RGB:
     return rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
 
 
-def desaturate_to_gamut(rgb: torch.Tensor) -> torch.Tensor:
-    """Bring linear sRGB with a negative channel (spectral colours outside the sRGB gamut, e.g. the
-    deep-red sun at the horizon) into the gamut by mixing it with the grey of the same luminance
-    just enough that the lowest channel becomes 0; luminance is kept, in-gamut colours are untouched,
-    non-positive luminance gives 0. Differentiable (piecewise smooth)."""
+def desaturate_to_gamut(rgb: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 3"]:
+    """Bring linear sRGB (..., 3) with a negative channel (spectral colours outside the sRGB gamut,
+    e.g. the deep-red sun at the horizon) into the gamut by mixing it with the grey of the same
+    luminance just enough that the lowest channel becomes 0; luminance is kept, in-gamut colours are
+    untouched, non-positive luminance gives 0. Returns (..., 3). Differentiable (piecewise smooth)."""
     y = luminance(rgb)[..., None]
     m = rgb.min(-1, keepdim=True).values
     bad = m < 0
@@ -232,7 +237,8 @@ def sun_toa_y_integral(dtype=torch.float64, device=None) -> float:
 SUN_TOA_ILLUMINANCE_LUX = MAX_LUMINOUS_EFFICACY * sun_toa_y_integral()
 
 
-def spectrum_to_xyz(spectrum: torch.Tensor, wavelengths_nm, cmf: str = "table") -> torch.Tensor:
+def spectrum_to_xyz(spectrum: Float[Tensor, "*batch L"], wavelengths_nm: WavelengthsLike,
+                    cmf: str = "table") -> Float[Tensor, "*batch 3"]:
     """CIE XYZ of spectra (..., L) sampled at ``wavelengths_nm`` (L,) in W m^-2 [sr^-1] nm^-1,
     trapezoid rule over the samples, in units where the TOA sun has Y = 1. Returns (..., 3)."""
     lam = _tensor(wavelengths_nm, spectrum.dtype, spectrum.device).reshape(-1)
@@ -250,20 +256,21 @@ def spectrum_to_xyz(spectrum: torch.Tensor, wavelengths_nm, cmf: str = "table") 
     return (spectrum[..., None] * (c * w[:, None])).sum(-2) / sun_toa_y_integral()
 
 
-def spectrum_to_rgb(spectrum: torch.Tensor, wavelengths_nm, cmf: str = "table") -> torch.Tensor:
+def spectrum_to_rgb(spectrum: Float[Tensor, "*batch L"], wavelengths_nm: WavelengthsLike,
+                    cmf: str = "table") -> Float[Tensor, "*batch 3"]:
     """Linear sRGB (..., 3) of spectra (..., L) at ``wavelengths_nm`` (L,); see ``spectrum_to_xyz``
     for the normalisation (TOA sun luminance Y = 1)."""
     return xyz_to_rgb(spectrum_to_xyz(spectrum, wavelengths_nm, cmf))
 
 
-def band_edges(num_bands: int, dtype=None, device=None) -> torch.Tensor:
-    """``num_bands + 1`` equally spaced band edges over ``VISIBLE_RANGE_NM`` (nm)."""
+def band_edges(num_bands: int, dtype=None, device=None) -> Float[Tensor, " num_edges"]:
+    """``num_bands + 1`` equally spaced band edges over ``VISIBLE_RANGE_NM`` (nm), (num_bands + 1,)."""
     lo, hi = VISIBLE_RANGE_NM
     return torch.linspace(lo, hi, num_bands + 1, dtype=dtype or torch.get_default_dtype(), device=device)
 
 
 def solar_band_rgb_weights(num_bands: int, dtype=None, device=None, cmf: str = "table",
-                           step_nm: float = 1.0) -> torch.Tensor:
+                           step_nm: float = 1.0) -> Float[Tensor, "num_bands 3"]:
     """RGB response of the TOA sun's light in each of ``num_bands`` equal bands, (num_bands, 3).
 
     ``W[i] = k M integral_{band i} E_toa(lambda) cmf(lambda) d lambda`` (1 nm midpoint sub-steps,
@@ -281,8 +288,8 @@ def solar_band_rgb_weights(num_bands: int, dtype=None, device=None, cmf: str = "
     return xyz_to_rgb(xyz).to(dtype=dtype, device=device)
 
 
-def node_wavelengths(num_nodes: int, dtype=None, device=None) -> torch.Tensor:
-    """``num_nodes`` equally spaced wavelengths from 380 to 780 nm inclusive (nm)."""
+def node_wavelengths(num_nodes: int, dtype=None, device=None) -> Float[Tensor, " num_nodes"]:
+    """``num_nodes`` equally spaced wavelengths from 380 to 780 nm inclusive (nm), (num_nodes,)."""
     lo, hi = VISIBLE_RANGE_NM
     return torch.linspace(lo, hi, num_nodes, dtype=dtype or torch.get_default_dtype(), device=device)
 
@@ -297,7 +304,7 @@ def _hat_matrix(num_nodes: int, lam: torch.Tensor) -> torch.Tensor:
 
 
 def solar_node_rgb_weights(num_nodes: int, dtype=None, device=None, cmf: str = "table",
-                           step_nm: float = 1.0) -> torch.Tensor:
+                           step_nm: float = 1.0) -> Float[Tensor, "num_nodes 3"]:
     """RGB weights (num_nodes, 3) for a spectral factor sampled at ``node_wavelengths(num_nodes)``
     and reconstructed piecewise linearly in between: ``W[i] = k M integral hat_i(lambda) E_toa(lambda)
     cmf(lambda) d lambda``. A factor f(lambda) then has RGB ``sum_i f(lambda_i) W[i]`` with a
@@ -310,7 +317,7 @@ def solar_node_rgb_weights(num_nodes: int, dtype=None, device=None, cmf: str = "
     return xyz_to_rgb(xyz).to(dtype=dtype, device=device)
 
 
-def solar_node_irradiance(num_nodes: int, dtype=None, device=None, step_nm: float = 1.0) -> torch.Tensor:
+def solar_node_irradiance(num_nodes: int, dtype=None, device=None, step_nm: float = 1.0) -> Float[Tensor, " num_nodes"]:
     """Hat-weighted mean TOA solar spectral irradiance at each node, W m^-2 nm^-1, (num_nodes,)."""
     lam = _fine_grid(torch.float64, None, step_nm)
     hat = _hat_matrix(num_nodes, lam)
@@ -318,7 +325,7 @@ def solar_node_irradiance(num_nodes: int, dtype=None, device=None, step_nm: floa
     return ((hat.T @ e) / hat.sum(0)).to(dtype=dtype or torch.get_default_dtype(), device=device)
 
 
-def solar_band_centroids(num_bands: int, dtype=None, device=None, step_nm: float = 1.0) -> torch.Tensor:
+def solar_band_centroids(num_bands: int, dtype=None, device=None, step_nm: float = 1.0) -> Float[Tensor, " num_bands"]:
     """Centroid wavelength of each band weighted by the TOA sun's visible power there,
     ``integral lambda E_toa (xbar + ybar + zbar) / integral E_toa (xbar + ybar + zbar)`` (nm), (num_bands,).
     Evaluating a band's spectral factor at its centroid instead of its centre removes the first-order
@@ -332,7 +339,8 @@ def solar_band_centroids(num_bands: int, dtype=None, device=None, step_nm: float
     return (num / den).to(dtype=dtype or torch.get_default_dtype(), device=device)
 
 
-def solar_band_mean_irradiance(num_bands: int, dtype=None, device=None, step_nm: float = 1.0) -> torch.Tensor:
+def solar_band_mean_irradiance(num_bands: int, dtype=None, device=None,
+                               step_nm: float = 1.0) -> Float[Tensor, " num_bands"]:
     """Mean TOA solar spectral irradiance in each band, W m^-2 nm^-1, (num_bands,)."""
     dtype = dtype or torch.get_default_dtype()
     lam = _fine_grid(torch.float64, None, step_nm)
@@ -344,12 +352,12 @@ def solar_band_mean_irradiance(num_bands: int, dtype=None, device=None, step_nm:
     return (s / c).to(dtype=dtype, device=device)
 
 
-def sun_rgb_toa(dtype=None, device=None, cmf: str = "table") -> torch.Tensor:
+def sun_rgb_toa(dtype=None, device=None, cmf: str = "table") -> Float[Tensor, "3"]:
     """Linear sRGB of the TOA sun (Y = 1 by construction of the units), (3,)."""
     return solar_band_rgb_weights(1, dtype, device, cmf)[0]
 
 
-def chromaticity_xy(rgb: torch.Tensor) -> torch.Tensor:
+def chromaticity_xy(rgb: Float[Tensor, "*batch 3"]) -> Float[Tensor, "*batch 2"]:
     """CIE 1931 (x, y) chromaticity of linear sRGB (..., 3) -> (..., 2)."""
     xyz = rgb_to_xyz(rgb)
     s = xyz.sum(-1, keepdim=True)

@@ -32,9 +32,15 @@ conjugate gradients; gradients use the adjoint solve (one more CG solve), not un
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+
+from forward.types import Float, ScalarLike, Tensor, Volume
+
+#: a field on the grid, with optional leading dimensions for several right-hand sides, (..., nx, ny, nz)
+Fields = Float[Tensor, "*rhs nx ny nz"]
 
 
 def _pad_axis(x: torch.Tensor, axis: int) -> torch.Tensor:
@@ -61,7 +67,7 @@ def _face_coeff(D: torch.Tensor, cloud: torch.Tensor, axis: int, h: float) -> to
     return both * harmonic + one * marshak
 
 
-def apply_operator(D: torch.Tensor, sigma_a: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
+def apply_operator(D: Volume, sigma_a: Volume, phi: Fields, spacing: Sequence[float], cloud: Volume) -> Fields:
     """(A phi) = -div(D grad phi) + sigma_a phi on the cloud cells, with clear-air cells held at phi = 0
     (identity rows); D, sigma_a, cloud (nx, ny, nz), phi (..., nx, ny, nz) (leading dims: several
     right-hand sides). Symmetric positive definite."""
@@ -99,7 +105,8 @@ def _diagonal(D: torch.Tensor, sigma_a: torch.Tensor, spacing, cloud: torch.Tens
     return cloud * diag + (1 - cloud)
 
 
-def conjugate_gradient(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6):
+def conjugate_gradient(D: Volume, sigma_a: Volume, b: Fields, spacing: Sequence[float], cloud: Volume,
+                       max_iter: int = 400, tol: float = 1e-6) -> tuple[Fields, int, float]:
     """Jacobi-preconditioned CG for A x = b, b (..., nx, ny, nz): every leading index is an independent
     right-hand side with its own CG coefficients, iterated together (one operator application per
     iteration for all of them). Returns (x, iterations, largest relative residual)."""
@@ -174,7 +181,8 @@ class _Solve(torch.autograd.Function):
         return g_D, g_sigma, lam, None, None, None, None, None
 
 
-def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6, info: dict | None = None):
+def solve_diffusion(D: Volume, sigma_a: Volume, b: Fields, spacing: Sequence[float], cloud: Volume, max_iter: int = 400,
+                    tol: float = 1e-6, info: dict | None = None) -> Fields:
     """x = A^-1 b, differentiable in D, sigma_a and b through the adjoint (``cloud``: 1 on cloud
     cells, 0 on clear air, not differentiated); b may carry leading dims (several right-hand sides
     solved together). D, sigma_a, cloud (nx, ny, nz), b and x (..., nx, ny, nz).
@@ -185,7 +193,7 @@ def solve_diffusion(D, sigma_a, b, spacing, cloud, max_iter=400, tol=1e-6, info:
     return _Solve.apply(D, sigma_a, b, tuple(spacing), cloud, max_iter, tol, info)
 
 
-def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor) -> torch.Tensor:
+def face_fluxes(D: Volume, phi: Fields, spacing: Sequence[float], cloud: Volume) -> Float[Tensor, "*rhs 3 nx ny nz"]:
     """Diffuse flux F = -D grad phi at cell centres, (..., 3, nx, ny, nz) for phi (..., nx, ny, nz): per
     axis the mean of the two face fluxes of the discrete operator (harmonic-mean D between cloud
     cells, the Marshak flux phi_c / 2 (exactly 2 D phi_c / (4 D + h)) on faces to clear air), so
@@ -202,18 +210,18 @@ def face_fluxes(D: torch.Tensor, phi: torch.Tensor, spacing, cloud: torch.Tensor
 
 
 def diffusion_source(
-    extinction: torch.Tensor,
-    sun_transmittance: torch.Tensor,
-    spacing,
-    albedo,
-    mean_cosine,
+    extinction: Volume,
+    sun_transmittance: Fields,
+    spacing: Sequence[float],
+    albedo: ScalarLike,
+    mean_cosine: ScalarLike,
     max_iter: int = 400,
     tol: float = 1e-6,
     min_extinction: float | None = None,
     source_is_reduced: bool = False,
-    direct: torch.Tensor | None = None,
-    reference_spacing=None,
-) -> tuple[torch.Tensor, dict]:
+    direct: Fields | None = None,
+    reference_spacing: Sequence[float] | None = None,
+) -> tuple[Float[Tensor, "*rhs 4 nx ny nz"], dict]:
     """The orders >= 2 as a directional source (..., 4, nx, ny, nz), per unit sun irradiance (leading
     dims of ``sun_transmittance`` / ``direct``: several sources solved together): channel 0 is
     the isotropic part, channels 1-3 the vector albedo 3 g_m F / (4 pi), so that the radiance source
@@ -274,7 +282,7 @@ def diffusion_source(
     return src, info
 
 
-def evaluate_directional(src: torch.Tensor, ray_direction: torch.Tensor) -> torch.Tensor:
+def evaluate_directional(src: Float[Tensor, "*batch 4"], ray_direction: Float[Tensor, "*#batch 3"]) -> Float[Tensor, "*batch"]:
     """J = src[..., 0] - src[..., 1:4] . r, clamped at 0, for per-sample sources (..., 4) and ray
     directions (..., 3) (unit, from the eye)."""
     return (src[..., 0] - (src[..., 1:4] * ray_direction).sum(-1)).clamp_min(0.0)

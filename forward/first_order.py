@@ -44,7 +44,8 @@ import torch
 import torch.nn.functional as F
 
 from forward.grid import GridSpec, sample_grid
-from forward.raymarch import optical_depth_before
+from forward.raymarch import PerSegment, RaySamples, optical_depth_before
+from forward.types import Float, Rays, Tensor, Vector3, Volume
 
 RELATIVE_TAU = 12.0
 THICK = 0.05
@@ -84,8 +85,8 @@ def _centre_plane_crossings(start: torch.Tensor, direction: torch.Tensor, length
     return torch.cat(out, 1)
 
 
-def line_integral(values: torch.Tensor, spec: GridSpec, start: torch.Tensor, direction: torch.Tensor,
-                  length: torch.Tensor) -> torch.Tensor:
+def line_integral(values: Volume, spec: GridSpec, start: Float[Tensor, "N 3"],
+                  direction: Float[Tensor, "N 3"] | Vector3, length: Float[Tensor, " N"]) -> Float[Tensor, " N"]:
     """Exact integral of the trilinear field of ``values`` (zero outside the grid, as
     ``forward.grid.sample_grid``) along straight segments.
 
@@ -121,11 +122,12 @@ def line_integral(values: torch.Tensor, spec: GridSpec, start: torch.Tensor, dir
     return (half * sigma.sum(-1)).sum(-1)
 
 
-def sun_optical_depth(points: torch.Tensor, extinction: torch.Tensor, tau_grid: torch.Tensor, spec: GridSpec,
-                      sun_dir: torch.Tensor, near_km: float) -> torch.Tensor:
-    """Optical depth from ``points`` (N, 3) towards the sun: the exact integral over the first
-    ``near_km`` km plus the per-voxel optical depth ``tau_grid`` (nx, ny, nz) interpolated at the far
-    end (border-clamped inside the grid, 0 outside it: a ray that has left the box meets nothing)."""
+def sun_optical_depth(points: Float[Tensor, "N 3"], extinction: Volume, tau_grid: Volume, spec: GridSpec,
+                      sun_dir: Vector3, near_km: float) -> Float[Tensor, " N"]:
+    """Optical depth (N,) from ``points`` (N, 3) towards the sun (``sun_dir`` (3,), unit): the exact
+    integral of ``extinction`` (nx, ny, nz) km^-1 over the first ``near_km`` km plus the per-voxel
+    optical depth ``tau_grid`` (nx, ny, nz) interpolated at the far end (border-clamped inside the
+    grid, 0 outside it: a ray that has left the box meets nothing)."""
     N = points.shape[0]
     if N == 0:
         return points.new_zeros(0)
@@ -139,7 +141,7 @@ def sun_optical_depth(points: torch.Tensor, extinction: torch.Tensor, tau_grid: 
     return near + torch.where(inside, far, torch.zeros_like(far))
 
 
-def neighbourhood_range(extinction: torch.Tensor) -> torch.Tensor:
+def neighbourhood_range(extinction: Volume) -> Volume:
     """Largest minus smallest extinction in each voxel's 3x3x3 neighbourhood (zero outside the
     grid; no gradient), (nx, ny, nz): where it is 0 the field is locally constant and the plain
     march is already exact."""
@@ -150,21 +152,23 @@ def neighbourhood_range(extinction: torch.Tensor) -> torch.Tensor:
         return (hi - lo)[0, 0]
 
 
-def one_minus_exp_over(x: torch.Tensor) -> torch.Tensor:
-    """(1 - exp(-x)) / x, finite and smooth through x = 0 (-> 1 - x / 2), for any real x."""
+def one_minus_exp_over(x: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+    """(1 - exp(-x)) / x elementwise, finite and smooth through x = 0 (-> 1 - x / 2), for any real x."""
     small = x.abs() < 1e-6
     safe = torch.where(small, torch.ones_like(x), x)
     return torch.where(small, 1.0 - 0.5 * x, -torch.expm1(-safe) / safe)
 
 
-def segment_sun_factor(dtau: torch.Tensor, tau_start: torch.Tensor, tau_end: torch.Tensor) -> torch.Tensor:
+def segment_sun_factor(dtau: Float[Tensor, "*batch"], tau_start: Float[Tensor, "*batch"],
+                       tau_end: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
     """The per-segment factor that replaces exp(-tau_sun(midpoint)) in the source J of the
     compositing ``T_before (1 - exp(-dtau)) J``: the closed-form integral of the module docstring
     divided by (1 - exp(-dtau)),
 
         exp(-tau0) dtau (1 - exp(-x)) / x / (1 - exp(-dtau)),  x = dtau + tau1 - tau0,
 
-    evaluated without overflow for x < 0 (tau_sun falling along the ray) and finite at dtau = 0."""
+    evaluated without overflow for x < 0 (tau_sun falling along the ray) and finite at dtau = 0.
+    Elementwise, one value per segment (e.g. (S,))."""
     x = dtau + tau_end - tau_start
     # exp(-tau0) (1 - e^-x) / x, written as exp(-tau0 - x) (1 - e^x) / (-x) where x < 0 (no overflow);
     # both branches are smooth and equal at x = 0, so the gradient is continuous there
@@ -175,9 +179,9 @@ def segment_sun_factor(dtau: torch.Tensor, tau_start: torch.Tensor, tau_end: tor
     return lit / one_minus_exp_over(dtau)
 
 
-def exact_single_scattering(samples, origins: torch.Tensor, directions: torch.Tensor, extinction: torch.Tensor,
-                            tau_grid: torch.Tensor, spec: GridSpec, sun_dir: torch.Tensor, sigma_mid: torch.Tensor,
-                            near_voxels: float = 8.0) -> tuple[torch.Tensor, torch.Tensor, dict]:
+def exact_single_scattering(samples: RaySamples, origins: Rays, directions: Rays, extinction: Volume,
+                            tau_grid: Volume, spec: GridSpec, sun_dir: Vector3, sigma_mid: PerSegment,
+                            near_voxels: float = 8.0) -> tuple[PerSegment, PerSegment, dict]:
     """Per-segment optical thickness and sun factor for the first order (module docstring).
 
     Args:

@@ -14,6 +14,8 @@ from typing import cast
 import torch
 import torch.nn.functional as F
 
+from forward.types import Float, Points, Tensor, Volume
+
 Vec3 = tuple[float, float, float]  # a point or an extent (km) along x, y, z
 Shape3 = tuple[int, int, int]  # voxels along x, y, z
 
@@ -44,17 +46,17 @@ class GridSpec:
     def num_voxels(self) -> int:
         return self.shape[0] * self.shape[1] * self.shape[2]
 
-    def axis_centres(self, axis: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    def axis_centres(self, axis: int, device=None, dtype=torch.float32) -> Float[Tensor, " n"]:
         """Voxel-centre coordinates along one axis, shape (n_axis,)."""
         h = self.spacing[axis]
         return self.lower[axis] + (torch.arange(self.shape[axis], device=device, dtype=dtype) + 0.5) * h
 
-    def voxel_centres(self, device=None, dtype=torch.float32) -> torch.Tensor:
+    def voxel_centres(self, device=None, dtype=torch.float32) -> Float[Tensor, "nx ny nz 3"]:
         """World positions of all voxel centres, shape (nx, ny, nz, 3)."""
         axes = [self.axis_centres(a, device, dtype) for a in range(3)]
         return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
 
-    def to_normalized(self, points: torch.Tensor) -> torch.Tensor:
+    def to_normalized(self, points: Points) -> Float[Tensor, "*batch 3"]:
         """World points (..., 3) -> grid_sample coordinates in [-1, 1], last axis ordered (z, y, x)."""
         lo = torch.tensor(self.lower, dtype=points.dtype, device=points.device)
         hi = torch.tensor(self.upper, dtype=points.dtype, device=points.device)
@@ -65,9 +67,10 @@ class GridSpec:
 class DensityGrid:
     """Cloud density (dimensionless, scaled to extinction by the medium) on a ``GridSpec``.
 
-    ``values`` has shape (nx, ny, nz)."""
+    ``values`` has shape (nx, ny, nz); a tensor with ``requires_grad`` there gives gradients with
+    respect to the density of every voxel."""
 
-    values: torch.Tensor
+    values: Volume
     spec: GridSpec
 
     def __post_init__(self) -> None:
@@ -75,7 +78,8 @@ class DensityGrid:
             raise ValueError(f"density grid values have shape {tuple(self.values.shape)}, spec says {self.spec.shape}")
 
 
-def sample_grid(values: torch.Tensor, spec: GridSpec, points: torch.Tensor, padding: str = "zeros") -> torch.Tensor:
+def sample_grid(values: Volume | Float[Tensor, "C nx ny nz"], spec: GridSpec, points: Points,
+                padding: str = "zeros") -> Float[Tensor, "*batch"] | Float[Tensor, "*batch C"]:
     """Trilinear interpolation of voxel values at world points.
 
     Args:

@@ -23,13 +23,18 @@ import torch
 
 from forward.grid import GridSpec, Shape3, Vec3
 from forward.safe import safe_sqrt
+from forward.types import Bool, Float, Points, Rays, Tensor, Volume
+
+#: ball centres (km), radii (km) and centre densities: (B, 3), (B,), (B,)
+Centres = Float[Tensor, "B 3"]
+PerBall = Float[Tensor, " B"]
 
 # f(q) = sum_k KERNEL_COEFFS[k] q^k
 KERNEL_COEFFS = (1.0, -22.0 / 9.0, 17.0 / 9.0, -4.0 / 9.0)
 
 
-def wyvill_kernel(q: torch.Tensor) -> torch.Tensor:
-    """Soft-object kernel of q = r^2 / R^2 (dimensionless), 0 for q >= 1."""
+def wyvill_kernel(q: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+    """Soft-object kernel of q = r^2 / R^2 (dimensionless, any shape), 0 for q >= 1."""
     qc = torch.clamp(q, 0.0, 1.0)
     value = 1.0 + qc * (-22.0 / 9.0 + qc * (17.0 / 9.0 - 4.0 / 9.0 * qc))
     return torch.where(q < 1.0, value, torch.zeros_like(value))
@@ -44,7 +49,7 @@ def _check_balls(centres: torch.Tensor, radii: torch.Tensor, densities: torch.Te
         )
 
 
-def metaball_density(points: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor, densities: torch.Tensor) -> torch.Tensor:
+def metaball_density(points: Points, centres: Centres, radii: PerBall, densities: PerBall) -> Float[Tensor, "*batch"]:
     """Dense evaluation of the field at points (..., 3) -> (...). Memory O(points x balls): use it for
     few points (tests, Monte Carlo); ``voxelize_metaballs`` is the memory-safe path for grids."""
     _check_balls(centres, radii, densities)
@@ -52,14 +57,14 @@ def metaball_density(points: torch.Tensor, centres: torch.Tensor, radii: torch.T
     return (densities * wyvill_kernel(d2 / radii**2)).sum(-1)
 
 
-def metaball_bounds(centres: torch.Tensor, radii: torch.Tensor) -> tuple[list[float], list[float]]:
+def metaball_bounds(centres: Centres, radii: PerBall) -> tuple[list[float], list[float]]:
     """Axis-aligned box (km) holding every ball's support."""
     c, r = centres.detach(), radii.detach()[:, None]
     return (c - r).min(0).values.tolist(), (c + r).max(0).values.tolist()
 
 
 def grid_spec_for_metaballs(
-    centres: torch.Tensor, radii: torch.Tensor, resolution: int = 96, margin_voxels: float = 1.0
+    centres: Centres, radii: PerBall, resolution: int = 96, margin_voxels: float = 1.0
 ) -> GridSpec:
     """Grid of cubic voxels over the balls' support: ``resolution`` voxels along the longest axis,
     plus ``margin_voxels`` of empty space on each side."""
@@ -74,12 +79,12 @@ def grid_spec_for_metaballs(
 
 
 def voxelize_metaballs(
-    centres: torch.Tensor,
-    radii: torch.Tensor,
-    densities: torch.Tensor,
+    centres: Centres,
+    radii: PerBall,
+    densities: PerBall,
     spec: GridSpec,
     max_elements: int = 4_000_000,
-) -> torch.Tensor:
+) -> Volume:
     """Density at every voxel centre, shape ``spec.shape``; differentiable in all ball parameters.
 
     Only voxels inside each ball's bounding box are touched: balls are grouped by box size, each group
@@ -140,7 +145,8 @@ def voxelize_metaballs(
     return out.reshape(spec.shape)
 
 
-def ray_ball_intervals(origins: torch.Tensor, directions: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor):
+def ray_ball_intervals(origins: Rays, directions: Rays, centres: Centres,
+                       radii: PerBall) -> tuple[Float[Tensor, "R B"], Float[Tensor, "R B"], Bool[Tensor, "R B"]]:
     """Entry and exit ray parameters (km) of each ray with each ball.
 
     Args: origins, directions (R, 3) with unit directions; centres (B, 3); radii (B,).
@@ -155,10 +161,11 @@ def ray_ball_intervals(origins: torch.Tensor, directions: torch.Tensor, centres:
     return -b - root, -b + root, hit
 
 
-def ray_metaball_hull(origins: torch.Tensor, directions: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor,
-                      chunk: int = 8192):
+def ray_metaball_hull(origins: Rays, directions: Rays, centres: Centres, radii: PerBall,
+                      chunk: int = 8192) -> tuple[Float[Tensor, " R"], Float[Tensor, " R"]]:
     """Per ray, the smallest interval [t_near, t_far] (km, t >= 0) holding every ball it crosses, used to
-    skip empty space. Rays that miss every ball get t_near = t_far = 0. No gradient (the field vanishes
+    skip empty space, as (t_near, t_far), each (R,) for rays (R, 3). Rays that miss every ball get
+    t_near = t_far = 0. No gradient (the field vanishes
     at the interval ends, so the bounds carry none)."""
     R = origins.shape[0]
     out_near = torch.zeros(R, dtype=origins.dtype, device=origins.device)
@@ -200,14 +207,14 @@ def _kernel_antiderivative(u: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 
 
 def metaball_optical_depth(
-    origins: torch.Tensor,
-    directions: torch.Tensor,
-    centres: torch.Tensor,
-    radii: torch.Tensor,
-    densities: torch.Tensor,
-    t_min: torch.Tensor | float = 0.0,
-    t_max: torch.Tensor | float = float("inf"),
-) -> torch.Tensor:
+    origins: Rays,
+    directions: Rays,
+    centres: Centres,
+    radii: PerBall,
+    densities: PerBall,
+    t_min: float | Float[Tensor, ""] | Float[Tensor, " R"] = 0.0,
+    t_max: float | Float[Tensor, ""] | Float[Tensor, " R"] = float("inf"),
+) -> Float[Tensor, " R"]:
     """Exact integral of the metaball density along rays, from t_min to t_max (km x density).
 
     With q(t) = (t - t_c)^2 / R^2 + m along the ray, each ball's density is the degree-6 polynomial

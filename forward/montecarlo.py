@@ -52,6 +52,7 @@ from forward.camera import PinholeCamera
 from forward.grid import DensityGrid, GridSpec, sample_grid
 from forward.lights import ConstantSky, Medium, Sun
 from forward.phase import phase_function, sample_henyey_greenstein
+from forward.types import Float, Image, ImageMap, Tensor
 
 __all__ = [
     "MonteCarloSettings",
@@ -79,8 +80,9 @@ def _exp1(n: int, gen: torch.Generator, dtype, device) -> torch.Tensor:
     return -torch.log1p(-_rand(n, gen, dtype, device))
 
 
-def sample_rayleigh(u: torch.Tensor) -> torch.Tensor:
-    """Exact inverse-CDF sample of cos(theta) for the Rayleigh phase function 3 (1 + mu^2) / (16 pi).
+def sample_rayleigh(u: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+    """Exact inverse-CDF samples of cos(theta) for the Rayleigh phase function 3 (1 + mu^2) / (16 pi)
+    from uniform ``u`` in [0, 1) (any shape).
 
     The CDF on [-1, 1] is (mu^3 + 3 mu + 4) / 8; Cardano's formula for mu^3 + 3 mu - 2 s = 0 with
     s = 4 u - 2 gives mu = A - 1 / A, A = cbrt(s + sqrt(s^2 + 1))."""
@@ -119,11 +121,12 @@ def sample_phase_cosine(
     generator: torch.Generator,
     dtype=torch.float64,
     device=None,
-) -> torch.Tensor:
-    """Exact samples of the scattering-angle cosine from ``forward.phase.phase_function(., g, model,
-    rayleigh_fraction)``: the Rayleigh lobe with probability ``rayleigh_fraction`` (exact inverse
-    CDF), else the model lobe (HG inverse CDF, Cornette-Shanks by rejection from HG). The pdf of the
-    result is exactly the phase function, so path weights need no phase / pdf factor."""
+) -> Float[Tensor, " n"]:
+    """``n`` exact samples (n,) of the scattering-angle cosine from
+    ``forward.phase.phase_function(., g, model, rayleigh_fraction)``: the Rayleigh lobe with
+    probability ``rayleigh_fraction`` (exact inverse CDF), else the model lobe (HG inverse CDF,
+    Cornette-Shanks by rejection from HG). The pdf of the result is exactly the phase function, so
+    path weights need no phase / pdf factor."""
     mu = _sample_lobe(n, g, model, generator, dtype, device)
     if rayleigh_fraction > 0.0 and model != "rayleigh":
         pick = _rand(n, generator, dtype, device) < rayleigh_fraction
@@ -133,9 +136,11 @@ def sample_phase_cosine(
     return mu
 
 
-def scatter_directions(d: torch.Tensor, cos_theta: torch.Tensor, u_phi: torch.Tensor) -> torch.Tensor:
+def scatter_directions(d: Float[Tensor, "n 3"], cos_theta: Float[Tensor, " n"],
+                       u_phi: Float[Tensor, " n"]) -> Float[Tensor, "n 3"]:
     """Rotate unit directions ``d`` (n, 3) by polar angle acos(cos_theta) and azimuth 2 pi u_phi
-    (branchless orthonormal basis of Duff et al. 2017)."""
+    (``cos_theta``, ``u_phi`` (n,); branchless orthonormal basis of Duff et al. 2017); unit
+    directions (n, 3)."""
     x, y, z = d.unbind(-1)
     sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
     a = -1.0 / (sign + z)
@@ -199,12 +204,12 @@ class MonteCarloSettings:
 class MonteCarloResult:
     """Output of ``render_reference``; radiance in the units of ``Sun.irradiance`` / sr."""
 
-    radiance: torch.Tensor  # (H, W, 3) all orders
-    per_order: torch.Tensor  # (max_order + 1, H, W, 3); last entry = orders >= max_order
-    stderr: torch.Tensor  # (H, W, 3) standard error of the mean of ``radiance``
-    transmittance: torch.Tensor  # (H, W) camera-ray transmittance through the medium
-    per_order_stderr: torch.Tensor  # (max_order + 1, H, W, 3)
-    transmittance_stderr: torch.Tensor  # (H, W)
+    radiance: Image  # all orders
+    per_order: Float[Tensor, "orders H W 3"]  # orders = max_order + 1; last entry = orders >= max_order
+    stderr: Image  # standard error of the mean of ``radiance``
+    transmittance: ImageMap  # camera-ray transmittance through the medium
+    per_order_stderr: Float[Tensor, "orders H W 3"]
+    transmittance_stderr: ImageMap
     samples_per_pixel: int
     truncated_paths: int
 
@@ -311,10 +316,11 @@ def _sky(sky: ConstantSky, d: torch.Tensor) -> torch.Tensor:
     return torch.where(d[:, 2:3] < 0, gr, rad)
 
 
-def grid_optical_depth(grid: DensityGrid, medium: Medium, origins: torch.Tensor, directions: torch.Tensor,
-                       n_steps: int = 20000, periodic_xy: bool = False) -> torch.Tensor:
-    """Deterministic optical depth of the path tracer's extinction field along rays (n, 3), by the
-    midpoint rule with ``n_steps`` steps over the ray's interval with the box (for tests)."""
+def grid_optical_depth(grid: DensityGrid, medium: Medium, origins: Float[Tensor, "n 3"], directions: Float[Tensor, "n 3"],
+                       n_steps: int = 20000, periodic_xy: bool = False) -> Float[Tensor, " n"]:
+    """Deterministic optical depth (n,) (float64) of the path tracer's extinction field along rays
+    (n, 3), by the midpoint rule with ``n_steps`` steps over the ray's interval with the box (for
+    tests)."""
     dtype = torch.float64
     field = _Field(grid, medium, periodic_xy, dtype, origins.device)
     o, d = origins.to(dtype).reshape(-1, 3), directions.to(dtype).reshape(-1, 3)

@@ -20,49 +20,53 @@ import math
 import torch
 
 from forward.safe import safe_pow
+from forward.types import Float, Tensor
 
 PHASE_MODELS = ("cornette_shanks", "henyey_greenstein", "rayleigh", "isotropic")
 
 
-def henyey_greenstein(cos_theta: torch.Tensor, g: torch.Tensor | float) -> torch.Tensor:
-    """Henyey-Greenstein phase function, sr^-1. Shapes broadcast."""
+def henyey_greenstein(cos_theta: Float[Tensor, "*batch"], g: float | Float[Tensor, "*#batch"]) -> Float[Tensor, "*batch"]:
+    """Henyey-Greenstein phase function, sr^-1, at ``cos_theta`` (any shape); ``g`` broadcasts
+    against it."""
     g = torch.as_tensor(g, dtype=cos_theta.dtype, device=cos_theta.device)
     denom = safe_pow(1.0 + g * g - 2.0 * g * cos_theta, 1.5)
     return (1.0 - g * g) / (4.0 * math.pi * denom)
 
 
-def cornette_shanks(cos_theta: torch.Tensor, g: torch.Tensor | float) -> torch.Tensor:
-    """Cornette-Shanks phase function (paper eq. 5 divided by 4 pi), sr^-1. Shapes broadcast."""
+def cornette_shanks(cos_theta: Float[Tensor, "*batch"], g: float | Float[Tensor, "*#batch"]) -> Float[Tensor, "*batch"]:
+    """Cornette-Shanks phase function (paper eq. 5 divided by 4 pi), sr^-1, at ``cos_theta`` (any
+    shape); ``g`` broadcasts against it."""
     g = torch.as_tensor(g, dtype=cos_theta.dtype, device=cos_theta.device)
     denom = (2.0 + g * g) * safe_pow(1.0 + g * g - 2.0 * g * cos_theta, 1.5)
     return 3.0 * (1.0 - g * g) * (1.0 + cos_theta * cos_theta) / (8.0 * math.pi * denom)
 
 
-def rayleigh(cos_theta: torch.Tensor) -> torch.Tensor:
-    """Rayleigh phase function, sr^-1."""
+def rayleigh(cos_theta: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+    """Rayleigh phase function, sr^-1, elementwise."""
     return 3.0 * (1.0 + cos_theta * cos_theta) / (16.0 * math.pi)
 
 
-def isotropic(cos_theta: torch.Tensor) -> torch.Tensor:
-    """Isotropic phase function 1 / (4 pi), sr^-1."""
+def isotropic(cos_theta: Float[Tensor, "*batch"]) -> Float[Tensor, "*batch"]:
+    """Isotropic phase function 1 / (4 pi), sr^-1, in the shape of ``cos_theta``."""
     return torch.full_like(cos_theta, 1.0 / (4.0 * math.pi))
 
 
 def phase_function(
-    cos_theta: torch.Tensor,
-    g: torch.Tensor | float,
+    cos_theta: Float[Tensor, "*batch"],
+    g: float | Float[Tensor, "*#batch"],
     model: str = "cornette_shanks",
-    rayleigh_fraction: torch.Tensor | float = 0.05,
-) -> torch.Tensor:
+    rayleigh_fraction: float | Float[Tensor, "*#batch"] = 0.05,
+) -> Float[Tensor, "*batch"]:
     """The cloud phase function: ``rayleigh_fraction * Rayleigh + (1 - rayleigh_fraction) * model``.
 
     Args:
         cos_theta: cosine of the scattering angle, any shape.
-        g: the model's asymmetry parameter (for CS this is the paper's g, not the mean cosine).
+        g: the model's asymmetry parameter (for CS this is the paper's g, not the mean cosine); a
+            number or a tensor that broadcasts against ``cos_theta`` (differentiable).
         model: one of ``PHASE_MODELS``.
-        rayleigh_fraction: weight of the Rayleigh lobe in [0, 1] (paper: 5 %).
+        rayleigh_fraction: weight of the Rayleigh lobe in [0, 1] (paper: 5 %), like ``g``.
     Returns:
-        phase value in sr^-1, shape of ``cos_theta`` broadcast with ``g``.
+        phase value in sr^-1, in the shape of ``cos_theta``.
     """
     if model == "cornette_shanks":
         lobe = cornette_shanks(cos_theta, g)
@@ -80,7 +84,7 @@ def phase_function(
     return f * rayleigh(cos_theta) + (1.0 - f) * lobe
 
 
-def cornette_shanks_mean_cosine(g: torch.Tensor | float) -> torch.Tensor | float:
+def cornette_shanks_mean_cosine(g: float | Float[Tensor, "*batch"]) -> float | Float[Tensor, "*batch"]:
     """Mean cosine <cos theta> of the Cornette-Shanks function: 3 g (4 + g^2) / (5 (2 + g^2))."""
     return 3.0 * g * (4.0 + g * g) / (5.0 * (2.0 + g * g))
 
@@ -99,9 +103,10 @@ def cornette_shanks_g_from_mean_cosine(mean_cosine: float, iterations: int = 60)
     return 0.5 * (lo + hi)
 
 
-def mean_cosine(model: str, g, rayleigh_fraction=0.0):
-    """Mean cosine of ``phase_function(model, g, rayleigh_fraction)`` (Rayleigh's is 0); floats or
-    tensors (differentiable)."""
+def mean_cosine(model: str, g: float | Float[Tensor, "..."],
+                rayleigh_fraction: float | Float[Tensor, "..."] = 0.0) -> float | Float[Tensor, "..."]:
+    """Mean cosine of ``phase_function(., g, model, rayleigh_fraction)`` (Rayleigh's is 0); floats or
+    tensors (differentiable; the result has the broadcast shape of ``g`` and ``rayleigh_fraction``)."""
     if model == "cornette_shanks":
         lobe = cornette_shanks_mean_cosine(g)
     elif model == "henyey_greenstein":
@@ -113,8 +118,9 @@ def mean_cosine(model: str, g, rayleigh_fraction=0.0):
     return (1.0 - rayleigh_fraction) * lobe
 
 
-def sample_henyey_greenstein(u: torch.Tensor, g: float) -> torch.Tensor:
-    """Inverse-CDF sample of cos(theta) for HG from uniform ``u`` in [0, 1) (for Monte Carlo)."""
+def sample_henyey_greenstein(u: Float[Tensor, "*batch"], g: float) -> Float[Tensor, "*batch"]:
+    """Inverse-CDF samples of cos(theta) for HG from uniform ``u`` in [0, 1) (any shape; for Monte
+    Carlo)."""
     if abs(g) < 1e-4:
         return 1.0 - 2.0 * u
     s = (1.0 - g * g) / (1.0 - g + 2.0 * g * u)

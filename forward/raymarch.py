@@ -17,10 +17,14 @@ from dataclasses import dataclass
 import torch
 
 from forward.grid import GridSpec
+from forward.types import Float, Int, PerRay, Rays, Tensor
+
+#: one value per ray-march segment, (S,)
+PerSegment = Float[Tensor, " S"]
 
 
-def ray_box_interval(origins: torch.Tensor, directions: torch.Tensor, spec: GridSpec):
-    """Slab test: (t_near, t_far) (km, t_near >= 0) of rays (R, 3) with the grid box; empty when
+def ray_box_interval(origins: Rays, directions: Rays, spec: GridSpec) -> tuple[PerRay, PerRay]:
+    """Slab test: (t_near, t_far) (km, t_near >= 0, each (R,)) of rays (R, 3) with the grid box; empty when
     t_far <= t_near. No gradient (the bounds do not depend on scene parameters)."""
     with torch.no_grad():
         lo = torch.tensor(spec.lower, dtype=origins.dtype, device=origins.device)
@@ -37,18 +41,19 @@ def ray_box_interval(origins: torch.Tensor, directions: torch.Tensor, spec: Grid
 class RaySamples:
     """The ragged set of segment midpoints along all rays."""
 
-    ray_index: torch.Tensor  # (S,) which ray
-    slot: torch.Tensor  # (S,) segment number along its ray
-    t_mid: torch.Tensor  # (S,) km from the ray origin
-    length: torch.Tensor  # (S,) km
-    points: torch.Tensor  # (S, 3) world midpoints
-    num_rays: int
-    max_slots: int
+    ray_index: Int[Tensor, " S"]  # which ray
+    slot: Int[Tensor, " S"]  # segment number along its ray
+    t_mid: PerSegment  # km from the ray origin
+    length: PerSegment  # km
+    points: Float[Tensor, "S 3"]  # world midpoints (km)
+    num_rays: int  # R
+    max_slots: int  # the most segments on one ray
 
 
-def ray_samples(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
+def ray_samples(origins: Rays, directions: Rays, t_near: PerRay, t_far: PerRay,
                 step: float, bytes_per_segment: float = 0.0) -> RaySamples:
-    """Cut each ray's [t_near, t_far] into ceil(length / step) equal segments (<= step km each).
+    """Cut each ray's [t_near, t_far] (km, (R,)) into ceil(length / step) equal segments (<= step km
+    each) along rays (R, 3).
 
     ``bytes_per_segment`` > 0: the segment count is checked against the memory budget
     (``forward.budget``) before anything of that size is allocated."""
@@ -75,7 +80,7 @@ def ray_samples(origins: torch.Tensor, directions: torch.Tensor, t_near: torch.T
     return RaySamples(ray_index, slot, t_mid, seg, points, num_rays, max_slots)
 
 
-def optical_depth_before(samples: RaySamples, optical_thickness: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def optical_depth_before(samples: RaySamples, optical_thickness: PerSegment) -> tuple[PerSegment, Float[Tensor, " R"]]:
     """Per segment (S,) the optical depth from its ray's start to the segment's start, and per ray
     (R,) the total optical depth, for segment optical thicknesses (S,)."""
     R, M = samples.num_rays, max(samples.max_slots, 1)
@@ -84,7 +89,8 @@ def optical_depth_before(samples: RaySamples, optical_thickness: torch.Tensor) -
     return before[samples.ray_index, samples.slot], dense.sum(1)
 
 
-def composite(samples: RaySamples, optical_thickness: torch.Tensor, source: torch.Tensor):
+def composite(samples: RaySamples, optical_thickness: PerSegment,
+              source: Float[Tensor, "S C"]) -> tuple[Float[Tensor, "R C"], Float[Tensor, " R"], PerSegment]:
     """Front-to-back compositing of segments.
 
     Args:

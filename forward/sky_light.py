@@ -32,13 +32,19 @@ given, for directions below the horizon) -- see ``as_radiance_function``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 
 from forward.grid import GridSpec
+from forward.lights import Medium
 from forward.phase import phase_function
 from forward.transmittance import optical_depth_towards
+from forward.types import Float, Int, ScalarLike, Tensor, Vector3, Volume
+
+#: a sky as a function: unit directions towards the sky (..., 3) -> RGB radiance (..., 3)
+RadianceFunction = Callable[[Float[Tensor, "*batch 3"]], Float[Tensor, "*batch 3"]]
 
 SUPPORTED_K = (6, 14, 18, 26)
 
@@ -70,7 +76,7 @@ def _element_directions(K: int) -> list[tuple[float, float, float]]:
     return out
 
 
-def cube_map_quadrature(n: int, dtype=None, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+def cube_map_quadrature(n: int, dtype=None, device=None) -> tuple[Float[Tensor, "Q 3"], Float[Tensor, " Q"]]:
     """Texel-centre directions (6 n^2, 3) of a cube map with n x n texels per face and their exact
     solid angles (6 n^2,) (sum = 4 pi)."""
     dtype = dtype or torch.get_default_dtype()
@@ -105,8 +111,8 @@ class SkyElements:
     ``quadrature(n)`` gives the cube-map nodes (Q, 3), their solid angles (Q,) and the element each
     belongs to (Q,) (nearest element direction; inside the sun cone: the sun element)."""
 
-    directions: torch.Tensor
-    solid_angles: torch.Tensor
+    directions: Float[Tensor, "K 3"]
+    solid_angles: Float[Tensor, " K"]
     sun_cone_cos: float = -2.0
     base_count: int = 0
     _quad: dict = field(default_factory=dict, repr=False, compare=False)
@@ -115,7 +121,7 @@ class SkyElements:
     def count(self) -> int:
         return int(self.directions.shape[0])
 
-    def assign(self, dirs: torch.Tensor) -> torch.Tensor:
+    def assign(self, dirs: Float[Tensor, "Q 3"]) -> Int[Tensor, " Q"]:
         """Element index (Q,) of each direction (Q, 3)."""
         base = self.directions[: self.base_count].to(dirs.dtype)
         idx = (dirs @ base.T).argmax(-1)
@@ -124,7 +130,10 @@ class SkyElements:
             idx = torch.where(dirs @ sun >= self.sun_cone_cos, torch.full_like(idx, self.count - 1), idx)
         return idx
 
-    def quadrature(self, n: int, dtype=None, device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def quadrature(self, n: int, dtype=None,
+                   device=None) -> tuple[Float[Tensor, "Q 3"], Float[Tensor, " Q"], Int[Tensor, " Q"]]:
+        """The cube-map nodes (Q, 3) with n x n texels per face, their solid angles (Q,) and the
+        element of each (Q,) (cached per n, dtype and device)."""
         dtype = dtype or self.directions.dtype
         device = device if device is not None else self.directions.device
         key = (n, dtype, str(device))
@@ -134,7 +143,7 @@ class SkyElements:
         return self._quad[key]
 
 
-def sky_elements(K: int = 26, sun_direction: torch.Tensor | None = None, sun_cone_deg: float = 15.0,
+def sky_elements(K: int = 26, sun_direction: Vector3 | None = None, sun_cone_deg: float = 15.0,
                  solid_angle_resolution: int = 96, dtype=None, device=None) -> SkyElements:
     """The K sky elements (K in 6, 14, 18, 26), plus a cone of half-angle ``sun_cone_deg`` around
     ``sun_direction`` as element K when it is given (so K + 1 elements then; its transmittance is the
@@ -156,7 +165,7 @@ def sky_elements(K: int = 26, sun_direction: torch.Tensor | None = None, sun_con
     return el
 
 
-def as_radiance_function(sky):
+def as_radiance_function(sky) -> RadianceFunction:
     """A function directions (..., 3) -> radiance (..., 3) for a sky given as an object with a
     ``radiance`` method, a callable, or a ``ConstantSky``-like object whose ``radiance`` is a tensor
     (uniform; ``ground_radiance``, if not None, used where the direction points below the horizon)."""
@@ -192,7 +201,8 @@ def _view_frames(r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return e1, e2
 
 
-def cap_quadrature(cap_deg: float, n_theta: int, n_phi: int, dtype=None, device=None):
+def cap_quadrature(cap_deg: float, n_theta: int, n_phi: int, dtype=None,
+                   device=None) -> tuple[Float[Tensor, " n_theta"], Float[Tensor, " n_phi"], Float[Tensor, " n_theta"]]:
     """Polar product quadrature of the cap of half-angle ``cap_deg`` around +z: cell-centre angles
     theta (n_theta,) (cell edges quadratic in the index: dense at the pole, where a forward-peaked
     phase function is large), azimuths phi (n_phi,), and the exact cell solid angles (n_theta,)."""
@@ -216,19 +226,20 @@ def _cap_nodes(cap_deg: float, size: tuple[int, int], dtype, device) -> tuple[to
     return local, omega[:, None].expand(-1, n_p).reshape(-1)
 
 
-def element_intensities(view_directions: torch.Tensor, sky_radiance_fn, elements: SkyElements,
-                        g: torch.Tensor | float = 0.85, phase_model: str = "cornette_shanks",
-                        rayleigh_fraction: torch.Tensor | float = 0.05, quadrature_size: int = 24,
+def element_intensities(view_directions: Float[Tensor, "*batch 3"], sky_radiance_fn, elements: SkyElements,
+                        g: ScalarLike = 0.85, phase_model: str = "cornette_shanks",
+                        rayleigh_fraction: ScalarLike = 0.05, quadrature_size: int = 24,
                         cap_deg: float = 25.0, cap_size: tuple[int, int] = (16, 24),
-                        sun_direction: torch.Tensor | None = None, sun_cap_deg: float = 20.0,
-                        sun_cap_size: tuple[int, int] = (12, 24), chunk: int = 1024) -> torch.Tensor:
+                        sun_direction: Vector3 | None = None, sun_cap_deg: float = 20.0,
+                        sun_cap_size: tuple[int, int] = (12, 24), chunk: int = 1024) -> Float[Tensor, "*batch K 3"]:
     """Phase-weighted integrated sky intensity of every element towards every view direction.
 
     Args:
         view_directions: (..., 3) unit camera-ray directions (camera -> scene).
         sky_radiance_fn: the sky (see ``as_radiance_function``), radiance RGB per direction.
         elements: from ``sky_elements``.
-        g, phase_model, rayleigh_fraction: the cloud phase function (``forward.phase.phase_function``).
+        g, phase_model, rayleigh_fraction: the cloud phase function (``forward.phase.phase_function``);
+            ``g`` and ``rayleigh_fraction`` are scalars (numbers or 0-d tensors, differentiable).
         quadrature_size: cube-map texels per face edge (6 n^2 nodes) for the whole sphere.
         cap_deg, cap_size: around each view direction, where a forward-peaked phase function puts
             most of its weight, the cube-map nodes are replaced by a finer polar grid of
@@ -310,15 +321,15 @@ def element_intensities(view_directions: torch.Tensor, sky_radiance_fn, elements
     return out.reshape(*lead, K, 3)
 
 
-def element_transmittances(extinction: torch.Tensor, spec: GridSpec, elements: SkyElements) -> torch.Tensor:
+def element_transmittances(extinction: Volume, spec: GridSpec, elements: SkyElements) -> Float[Tensor, "K nx ny nz"]:
     """Transmittance (K, nx, ny, nz) from every voxel centre towards every element direction through
     the cloud (one O(voxels) slice sweep per direction; the sun element, if any, along the sun)."""
     return torch.stack([torch.exp(-optical_depth_towards(extinction, spec, elements.directions[k]))
                         for k in range(elements.count)], 0)
 
 
-def sky_first_order_source(transmittances: torch.Tensor, intensities: torch.Tensor,
-                           albedo: torch.Tensor | float) -> torch.Tensor:
+def sky_first_order_source(transmittances: Float[Tensor, " K *batch"], intensities: Float[Tensor, "*#batch K 3"],
+                           albedo: ScalarLike) -> Float[Tensor, "*batch 3"]:
     """``albedo * sum_l t_l I_l``: the single-scattered sky light radiance source J_sky (..., 3).
 
     ``transmittances`` is (K, *B) (e.g. the voxel grid or samples along rays), ``intensities`` is
@@ -334,8 +345,8 @@ __all__ = [
 ]
 
 
-def sky_light_terms(extinction: torch.Tensor, spec: GridSpec, medium, sky, view_directions: torch.Tensor,
-                    K: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sky_light_terms(extinction: Volume, spec: GridSpec, medium: Medium, sky, view_directions: Float[Tensor, "V 3"],
+                    K: int) -> tuple[Float[Tensor, "Kp nx ny nz"], Float[Tensor, "V Kp 3"]]:
     """The two factors of the first-order sky light (paper eq. 7), J_sky = sum_l I_l(view) t_l(x):
     per-voxel transmittances t (K', nx, ny, nz) towards every element (exact O(voxels) sweeps) and
     albedo x element intensities (V, K', 3) for V view directions (V, 3) (unit, camera -> scene).

@@ -60,6 +60,7 @@ import torch
 import torch.nn.functional as F
 
 from forward.grid import GridSpec
+from forward.types import Vector3, Volume
 
 
 def _shifted(x: torch.Tensor, d1: int, d2: int) -> torch.Tensor:
@@ -176,7 +177,8 @@ def _sheared_sweep(extinction: torch.Tensor, spec: GridSpec, direction: torch.Te
     return tau.permute(*inverse).contiguous()
 
 
-def optical_depth_towards(extinction: torch.Tensor, spec: GridSpec, direction: torch.Tensor | tuple) -> torch.Tensor:
+def optical_depth_towards(extinction: Volume, spec: GridSpec,
+                          direction: Vector3 | tuple[float, float, float]) -> Volume:
     """Optical depth (dimensionless) from each voxel centre to the grid boundary along ``direction``.
 
     Differentiable in ``extinction`` and in ``direction`` (through the lateral shift and the segment
@@ -185,13 +187,14 @@ def optical_depth_towards(extinction: torch.Tensor, spec: GridSpec, direction: t
     Args:
         extinction: (nx, ny, nz) extinction coefficient at voxel centres, km^-1.
         spec: the grid geometry (km).
-        direction: unit vector (3,) pointing from the voxel towards the light (e.g. the sun).
+        direction: vector (3,) pointing from the voxel towards the light (e.g. the sun), a tensor or
+            a tuple; normalised here.
     Returns:
         (nx, ny, nz) optical depth; transmittance is ``exp(-result)``.
     """
     return _sheared_sweep(extinction, spec, direction)
 
 
-def sun_transmittance(extinction: torch.Tensor, spec: GridSpec, sun_direction: torch.Tensor) -> torch.Tensor:
+def sun_transmittance(extinction: Volume, spec: GridSpec, sun_direction: Vector3) -> Volume:
     """Transmittance exp(-tau) from each voxel centre towards the sun inside the cloud grid, (nx, ny, nz)."""
     return torch.exp(-optical_depth_towards(extinction, spec, sun_direction))
