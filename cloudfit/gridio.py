@@ -250,34 +250,14 @@ def load_metaballs(path: str | os.PathLike) -> Metaballs:
         if not isinstance(tables, list):
             raise GridFormatError("no metaballs", file=str(p), key="metaballs",
                                   expected="[[metaballs]] tables with centre, radius, density", got=type(tables).__name__)
-        c, r, d = [], [], []
-        for i, t in enumerate(tables):
-            where = f"metaballs[{i}]"
-            if not isinstance(t, dict):
-                raise GridFormatError("not a table", file=str(p), key=where, expected="a table", got=t)
-            extra = sorted(set(t) - {"centre", "radius", "density"})
-            if extra:
-                raise GridFormatError("unknown key", file=str(p), key=f"{where}.{extra[0]}",
-                                      expected="only centre, radius, density", got=extra[0])
-            for key in ("centre", "radius", "density"):
-                if key not in t:
-                    raise GridFormatError("missing key", file=str(p), key=f"{where}.{key}",
-                                          expected="[x, y, z] km" if key == "centre" else "a number", got=None)
-            cen = t["centre"]
-            if not (isinstance(cen, list) and len(cen) == 3 and all(_is_real(x) for x in cen)):
-                raise GridFormatError("bad centre", file=str(p), key=f"{where}.centre", expected="[x, y, z] km", got=cen)
-            for key in ("radius", "density"):
-                if not _is_real(t[key]):
-                    raise GridFormatError("not a number", file=str(p), key=f"{where}.{key}", expected="a number", got=t[key])
-            c.append([float(x) for x in cen])
-            r.append(float(t["radius"]))
-            d.append(float(t["density"]))
+        from cloudfit.scene import Ball  # the scene's inline-ball schema: the same keys, types and limits
+
+        balls = [Ball.load(t, file=str(p), prefix=f"metaballs[{i}]", error=GridFormatError) for i, t in enumerate(tables)]
+        c = [b.centre for b in balls]
+        r = [b.radius for b in balls]
+        d = [b.density for b in balls]
         return _wrap_balls(np.array(c, dtype=np.float64).reshape(-1, 3), np.array(r), np.array(d), str(p))
     raise GridFormatError("unknown metaballs format", file=str(p), expected="a .npz or .toml file", got=p.suffix or "(none)")
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _wrap_balls(c: np.ndarray, r: np.ndarray, d: np.ndarray, file: str) -> Metaballs:

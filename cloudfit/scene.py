@@ -1,7 +1,8 @@
 """Scene files (TOML): parsing with strict validation, and building the forward model's tensors.
 
-Every key, its unit and default is listed in docs/scene-format.md (generated from the dataclasses
-below by ``python -m cloudfit.scene --doc``)."""
+The sections below are the scene's schema (``cloudfit.config.Schema``, pydantic): every key, its
+type, default, unit, limits and doc. docs/scene-format.md's key tables are generated from them
+(``python -m cloudfit.config_docs``) and ``SceneFile.model_json_schema()`` is their JSON schema."""
 
 from __future__ import annotations
 
@@ -10,12 +11,13 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Union, cast
 
 import numpy as np
 import torch
+from pydantic import AfterValidator, Discriminator, Tag, model_validator
 
-from cloudfit.config import parse_section, section_doc, spec
+from cloudfit.config import RGB, FilePath, Point, Schema, Vec3, fail, key
 from cloudfit.errors import CloudfitInputError
 from forward.camera import PinholeCamera
 from forward.grid import DensityGrid, GridSpec, Shape3
@@ -24,105 +26,189 @@ from forward.metaballs import grid_spec_for_metaballs, ray_metaball_hull, voxeli
 from forward.phase import PHASE_MODELS
 from forward.render import FIRST_ORDER_METHODS, MULTIPLE_SCATTERING_METHODS, RenderSettings
 
+if TYPE_CHECKING:
+    PhaseModel = str
+    MultipleScattering = str
+    FirstOrder = str
+else:  # the choices are the forward model's own lists
+    PhaseModel = Literal[PHASE_MODELS]
+    MultipleScattering = Literal[MULTIPLE_SCATTERING_METHODS]
+    FirstOrder = Literal[FIRST_ORDER_METHODS]
 
-@dataclass
-class DensitySection:
-    metaballs: list | None = spec("list", None, doc="inline balls: [{centre = [x, y, z], radius = r, density = d}, ...]")
-    metaballs_file: str | None = spec("path", None, doc=(
+
+class Ball(Schema):
+    """One inline metaball (``[density] metaballs = [{centre, radius, density}, ...]``); also
+    readable as a dict (``ball["radius"]``)."""
+
+    centre: Point = key(..., "ball centre", unit="km")
+    radius: float = key(..., "ball radius", unit="km", gt=0.0, le=1e6)
+    density: float = key(..., "density at the centre (before density_scale)", ge=0.0, le=1e6)
+
+    def __getitem__(self, name: str) -> Any:
+        return getattr(self, name)
+
+
+class DensitySection(Schema):
+    section: ClassVar[str] = "density"
+
+    metaballs: list[Ball] | None = key(None, "inline balls: [{centre = [x, y, z], radius = r, density = d}, ...]")
+    metaballs_file: FilePath | None = key(None, (
         ".npz (centres, radii, densities) or .toml with [[metaballs]]; relative to the scene file"))
-    grid_file: str | None = spec("path", None, doc=(
+    grid_file: FilePath | None = key(None, (
         ".npz (density, lower, upper), .npy (nx, ny, nz) with grid_lower/grid_upper, .vol (Mitsuba) or .nc (netCDF, CF "
         "coordinates in km or m; the only 3-D variable)"))
-    grid_lower: list | None = spec("vec3", None, unit="km", doc="lower corner of a .npy grid")
-    grid_upper: list | None = spec("vec3", None, unit="km", doc="upper corner of a .npy grid")
-    resolution: int = spec("int", 96, min=4, max=1024, doc="voxels along the longest axis when voxelising metaballs")
-    margin_voxels: float = spec("float", 1.0, min=0.0, max=64.0, doc="empty voxels around the balls")
-    density_scale: float = spec("float", 1.0, min=0.0, max=1e6, doc="multiplies every density")
+    grid_lower: Vec3 | None = key(None, "lower corner of a .npy grid", unit="km")
+    grid_upper: Vec3 | None = key(None, "upper corner of a .npy grid", unit="km")
+    resolution: int = key(96, "voxels along the longest axis when voxelising metaballs", ge=4, le=1024)
+    margin_voxels: float = key(1.0, "empty voxels around the balls", ge=0.0, le=64.0)
+    density_scale: float = key(1.0, "multiplies every density", ge=0.0, le=1e6)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> "DensitySection":
+        given = [k for k in ("metaballs", "metaballs_file", "grid_file") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise fail("give exactly one density source", expected="one of metaballs, metaballs_file, grid_file",
+                       got=given or None)
+        return self
 
 
-@dataclass
-class MediumSection:
-    extinction_scale: float = spec("float", min=0.0, min_exclusive=True, max=1e6, unit="km^-1", doc=(
-        "extinction per unit density (clouds: 10-300; above 1e6 float32 renders overflow)"))
-    albedo: float = spec("float", 0.99, min=0.0, max=1.0, doc="single-scattering albedo")
-    phase: str = spec("str", "cornette_shanks", choices=PHASE_MODELS, doc="phase function of the cloud particles")
-    g: float = spec("float", 0.85, min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True, doc=(
-        "asymmetry parameter (CS: the paper's g, not the mean cosine)"))
-    rayleigh_fraction: float = spec("float", 0.05, min=0.0, max=1.0, doc="weight of the Rayleigh lobe (paper: 5 %)")
+class MediumSection(Schema):
+    section: ClassVar[str] = "medium"
+
+    extinction_scale: float = key(..., "extinction per unit density (clouds: 10-300; above 1e6 float32 renders overflow)",
+                                  unit="km^-1", gt=0.0, le=1e6)
+    albedo: float = key(0.99, "single-scattering albedo", ge=0.0, le=1.0)
+    phase: PhaseModel = key("cornette_shanks", "phase function of the cloud particles")
+    g: float = key(0.85, "asymmetry parameter (CS: the paper's g, not the mean cosine)", gt=-1.0, lt=1.0)
+    rayleigh_fraction: float = key(0.05, "weight of the Rayleigh lobe (paper: 5 %)", ge=0.0, le=1.0)
 
 
-@dataclass
-class SunSection:
-    elevation_deg: float | None = spec("float", None, min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
-    azimuth_deg: float | None = spec("float", None, unit="deg", doc="counter-clockwise from +x towards +y")
-    direction: list | None = spec("vec3", None, doc="unit vector towards the sun (instead of elevation/azimuth)")
-    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, max=1e30, unit="radiance x sr", doc=(
-        "RGB irradiance normal to the beam at the cloud (atmosphere off)"))
+class SunSection(Schema):
+    section: ClassVar[str] = "sun"
+
+    elevation_deg: float | None = key(None, "sun elevation above the horizon", unit="deg", ge=-90.0, le=90.0)
+    azimuth_deg: float | None = key(None, "counter-clockwise from +x towards +y", unit="deg")
+    direction: Vec3 | None = key(None, "unit vector towards the sun (instead of elevation/azimuth)")
+    irradiance: RGB = key([1.0, 1.0, 1.0], "RGB irradiance normal to the beam at the cloud (atmosphere off)",
+                          unit="radiance x sr")
+
+    @model_validator(mode="after")
+    def _one_position(self) -> "SunSection":
+        if self.direction is None and (self.elevation_deg is None or self.azimuth_deg is None):
+            raise fail("missing sun position", expected="elevation_deg and azimuth_deg, or direction", got=None)
+        if self.direction is not None and (self.elevation_deg is not None or self.azimuth_deg is not None):
+            raise fail("give the sun either as direction or as elevation_deg + azimuth_deg, not both",
+                       expected="one of the two", got="both", key="direction")
+        if self.direction is not None and math.sqrt(sum(x * x for x in self.direction)) < 1e-9:
+            raise fail("zero vector", expected="a non-zero vector", got=self.direction, key="direction")
+        return self
 
 
-@dataclass
-class SkySection:
-    model: str = spec("str", "constant", choices=("constant", "atmosphere"), doc=(
-        "constant radiance, or the Rayleigh+Mie atmosphere"))
-    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, max=1e30, unit="radiance", doc=(
-        "constant sky radiance (model = constant)"))
-    ground_radiance: list | None = spec("rgb", None, min=0.0, max=1e30, unit="radiance", doc=(
-        "radiance from below the horizon (model = constant); default = radiance"))
-    altitude_km: float = spec("float", 0.0, min=-0.4, max=50.0, unit="km", doc=(
-        "altitude of the scene's z = 0 above sea level (model = atmosphere)"))
-    ground_albedo: float = spec("float", 0.1, min=0.0, max=1.0, doc="Lambertian ground albedo, grey (model = atmosphere)")
-    sun_scale: float = spec("float", 1.0, min=0.0, doc="multiplies the atmosphere's sun and sky (model = atmosphere)")
+class SkySection(Schema):
+    section: ClassVar[str] = "sky"
+
+    model: Literal["constant", "atmosphere"] = key("constant", "constant radiance, or the Rayleigh+Mie atmosphere")
+    radiance: RGB = key([0.05, 0.08, 0.15], "constant sky radiance (model = constant)", unit="radiance")
+    ground_radiance: RGB | None = key(None, "radiance from below the horizon (model = constant); default = radiance",
+                                      unit="radiance")
+    altitude_km: float = key(0.0, "altitude of the scene's z = 0 above sea level (model = atmosphere)", unit="km",
+                             ge=-0.4, le=50.0)
+    ground_albedo: float = key(0.1, "Lambertian ground albedo, grey (model = atmosphere)", ge=0.0, le=1.0)
+    sun_scale: float = key(1.0, "multiplies the atmosphere's sun and sky (model = atmosphere)", ge=0.0)
 
 
-@dataclass
-class CameraSection:
-    position: list = spec("vec3", min=-1e6, max=1e6, unit="km", doc="eye position")
-    look_at: list = spec("vec3", min=-1e6, max=1e6, unit="km", doc="point the camera looks at")
-    up: list = spec("vec3", [0.0, 0.0, 1.0], min=-1e6, max=1e6, doc="up vector (not parallel to the view)")
-    fov_deg: float = spec("float", 40.0, min=0.0, max=179.0, min_exclusive=True, unit="deg", doc="vertical field of view")
-    width: int = spec("int", 128, min=1, max=16384, unit="px", doc="image width")
-    height: int = spec("int", 128, min=1, max=16384, unit="px", doc="image height")
+class CameraSection(Schema):
+    section: ClassVar[str] = "camera"
+
+    position: Point = key(..., "eye position", unit="km")
+    look_at: Point = key(..., "point the camera looks at", unit="km")
+    up: Point = key([0.0, 0.0, 1.0], "up vector (not parallel to the view)")
+    fov_deg: float = key(40.0, "vertical field of view", unit="deg", gt=0.0, le=179.0)
+    width: int = key(128, "image width", unit="px", ge=1, le=16384)
+    height: int = key(128, "image height", unit="px", ge=1, le=16384)
+
+    @model_validator(mode="after")
+    def _a_view(self) -> "CameraSection":
+        if math.dist(self.position, self.look_at) < 1e-9:
+            raise fail("camera position equals look_at", expected="a point different from camera.position",
+                       got=self.look_at, key="look_at")
+        fwd = np.subtract(self.look_at, self.position)
+        if np.linalg.norm(np.cross(fwd, self.up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(self.up), 1e-30):
+            raise fail("camera up is parallel to the view direction", expected="a vector not parallel to look_at - position",
+                       got=self.up, key="up")
+        return self
 
 
-@dataclass
-class RenderSection:
-    step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
-    multiple_scattering: str = spec("str", "none", choices=MULTIPLE_SCATTERING_METHODS, doc="method for orders >= 2")
-    sky_elements: int = spec("int", 0, choices=(0, 6, 14, 18, 26), doc=(
-        "K sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)"))
-    sky_view_grid: int = spec("int", 16, min=1, max=64, doc=(
+class RenderSection(Schema):
+    section: ClassVar[str] = "render"
+
+    step_voxels: float = key(0.5, "ray-march step in voxel edges", gt=0.0)
+    multiple_scattering: MultipleScattering = key("none", "method for orders >= 2")
+    tolerance: float = key(0.05, (
+        "multiple_scattering = auto: the per-pixel relative error target; auto picks the cheapest method and angular "
+        "resolution whose estimated error meets it (forward/auto.py)"), gt=0.0, lt=1.0)
+    sky_elements: Literal[0, 6, 14, 18, 26] = key(0, "K sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)")
+    sky_view_grid: int = key(16, (
         "the sky light's phase towards the eye on an n x n grid of view directions interpolated per pixel (1 = the camera's "
-        "central ray for every pixel, as the paper)"))
-    max_order: int = spec("int", 3, min=1, max=64, doc="highest scattering order of the reference pattern")
-    pattern_size: int = spec("int", 11, min=3, max=41, doc="edge of the sample space in voxels (paper: up to 30)")
-    pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc=(
-        "cumulative contribution ratio r of kept paths"))
-    pattern_paths: int | None = spec("int", None, min=1, doc="n1: paths drawn at random from the kept n2 (None = all)")
-    pattern_seed: int = spec("int", 0, doc="seed of the stochastic path selection")
-    ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering computed on a grid this many times coarser")
-    aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (model = atmosphere)")
-    ordinates_n: int = spec("int", 4, min=2, max=16, doc=(
-        "multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to degree "
-        "n - 1, delta-M at degree n)"))
-    ordinates_tol: float = spec("float", 1e-3, min=0.0, max=1.0, min_exclusive=True, doc=(
-        "discrete_ordinates: relative residual of the GMRES solve"))
-    first_order: str = spec("str", "exact", choices=FIRST_ORDER_METHODS, doc=(
+        "central ray for every pixel, as the paper)"), ge=1, le=64)
+    max_order: int = key(3, "highest scattering order of the reference pattern", ge=1, le=64)
+    pattern_size: int = key(11, "edge of the sample space in voxels (paper: up to 30)", ge=3, le=41)
+    pattern_ratio: float = key(0.8, "cumulative contribution ratio r of kept paths", gt=0.0, le=1.0)
+    pattern_paths: int | None = key(None, "n1: paths drawn at random from the kept n2 (unset = all)", ge=1)
+    pattern_seed: int = key(0, "seed of the stochastic path selection")
+    ms_downsample: int = key(2, "multiple scattering computed on a grid this many times coarser", ge=1, le=8)
+    aerial_perspective: bool = key(True, "air between cloud and eye (model = atmosphere)")
+    ordinates_n: int = key(4, (
+        "multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to "
+        "degree n - 1, delta-M at degree n)"), ge=2, le=16)
+    ordinates_tol: float = key(1e-3, "discrete_ordinates: relative residual of the GMRES solve", gt=0.0, le=1.0)
+    first_order: FirstOrder = key("exact", (
         "single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain "
         "midpoint march (faster, 11-85 % low at sigma h 0.5-4 per voxel)"))
-    sun_near_voxels: float = spec("float", 8.0, min=0.0, max=64.0, min_exclusive=True, doc=(
-        "first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest"))
-    dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
-    device: str = spec("str", "auto", choices=("auto", "cpu", "cuda"), doc="auto = cuda when present")
+    sun_near_voxels: float = key(8.0, (
+        "first_order = exact: voxel edges of the sun path integrated exactly before the interpolated rest"), gt=0.0, le=64.0)
+    dtype: Literal["float32", "float64"] = key("float32", "tensor precision")
+    device: Literal["auto", "cpu", "cuda"] = key("auto", "auto = cuda when present")
 
 
-@dataclass
-class OutputSection:
-    exposure: float | None = spec("float", None, min=-60.0, max=60.0, unit="stops", doc=(
-        "PNG preview exposure; default: automatic"))
-    aovs: bool = spec("bool", True, doc="write alpha, depth and per-component layers into the EXR")
+class OutputSection(Schema):
+    section: ClassVar[str] = "output"
+
+    exposure: float | None = key(None, "PNG preview exposure; default: automatic", unit="stops", ge=-60.0, le=60.0)
+    aovs: bool = key(True, "write alpha, depth and per-component layers into the EXR")
 
 
-SECTIONS = {
+def _view_form(value: Any) -> str:
+    return "array" if isinstance(value, list) else "table"
+
+
+def _some_views(views: list[CameraSection]) -> list[CameraSection]:
+    if not views:
+        raise fail("an empty camera array", expected="a [camera] table or one [[camera]] table per view", got=[])
+    return views
+
+
+# one [camera] table, or one [[camera]] table per view (errors then name camera[i].key)
+Cameras = Annotated[Union[Annotated[CameraSection, Tag("table")],
+                          Annotated[list[CameraSection], AfterValidator(_some_views), Tag("array")]],
+                    Discriminator(_view_form)]
+
+
+class SceneFile(Schema):
+    """A whole scene file: its sections (the JSON schema of a scene is ``SceneFile.model_json_schema()``)."""
+
+    of_sections: ClassVar[bool] = True
+
+    density: DensitySection = key(..., "where the density comes from")
+    medium: MediumSection = key(..., "the cloud's optical properties")
+    sun: SunSection = key(..., "the sun")
+    sky: SkySection = key({}, "the sky")
+    camera: Cameras = key(..., "the camera, or one [[camera]] table per view")
+    render: RenderSection = key({}, "how to render")
+    output: OutputSection = key({}, "what to write")
+
+
+SECTIONS: dict[str, type[Schema]] = {
     "density": DensitySection,
     "medium": MediumSection,
     "sun": SunSection,
@@ -131,7 +217,7 @@ SECTIONS = {
     "render": RenderSection,
     "output": OutputSection,
 }
-REQUIRED_SECTIONS = ("density", "medium", "sun", "camera")
+REQUIRED_SECTIONS = tuple(name for name, f in SceneFile.model_fields.items() if f.is_required())
 
 
 @dataclass
@@ -169,12 +255,9 @@ class SceneConfig:
         return dataclasses.replace(self, camera=cameras[index], cameras=[cameras[index]])
 
     def to_dict(self) -> dict:
-        out: dict[str, Any] = {}
-        for name in SECTIONS:
-            sec = dataclasses.asdict(getattr(self, name))
-            out[name] = {k: v for k, v in sec.items() if v is not None}
+        out: dict[str, Any] = {name: getattr(self, name).model_dump(exclude_none=True) for name in SECTIONS}
         if len(self._views) > 1:
-            out["camera"] = [{k: v for k, v in dataclasses.asdict(c).items() if v is not None} for c in self._views]
+            out["camera"] = [c.model_dump(exclude_none=True) for c in self._views]
         return out
 
 
@@ -182,71 +265,12 @@ def parse_scene(data: dict, file: str | None = None, base_dir: Path | None = Non
     """Validate a scene dictionary (as loaded from TOML)."""
     if not isinstance(data, dict):
         raise CloudfitInputError("a scene must be a table of sections", file=file)
-    for key in data:
-        if key not in SECTIONS:
-            raise CloudfitInputError("unknown section", file=file, key=key, fix="known sections: " + ", ".join(SECTIONS))
-    for key in REQUIRED_SECTIONS:
-        if key not in data:
-            raise CloudfitInputError("missing section", file=file, key=key, fix=f"add a [{key}] table")
-    cam_data = data.get("camera")
-    if isinstance(cam_data, list):  # [[camera]]: several views of one scene
-        if not cam_data:
-            raise CloudfitInputError("an empty camera array", file=file, key="camera",
-                                     expected="a [camera] table or one [[camera]] table per view", got=[])
-        cameras = [parse_section(CameraSection, c, f"camera[{i}]", file) for i, c in enumerate(cam_data)]
-        data = {**data, "camera": cam_data[0]}
-    else:
-        cameras = None
-    parts = {name: parse_section(cls, data.get(name), name, file) for name, cls in SECTIONS.items()}
-    if cameras is not None:
-        parts["camera"] = cameras[0]
-    d: DensitySection = parts["density"]
-    given = [k for k in ("metaballs", "metaballs_file", "grid_file") if getattr(d, k) is not None]
-    if len(given) != 1:
-        raise CloudfitInputError("give exactly one density source", file=file, key="density",
-                                 expected="one of metaballs, metaballs_file, grid_file", got=given or None)
-    if d.metaballs is not None:
-        for i, ball in enumerate(d.metaballs):
-            _check_ball(ball, i, file)
-    s: SunSection = parts["sun"]
-    if s.direction is None and (s.elevation_deg is None or s.azimuth_deg is None):
-        raise CloudfitInputError("missing sun position", file=file, key="sun",
-                                 expected="elevation_deg and azimuth_deg, or direction", got=None)
-    if s.direction is not None and (s.elevation_deg is not None or s.azimuth_deg is not None):
-        raise CloudfitInputError("give the sun either as direction or as elevation_deg + azimuth_deg, not both",
-                                 file=file, key="sun.direction", expected="one of the two", got="both")
-    if s.direction is not None and math.sqrt(sum(x * x for x in s.direction)) < 1e-9:
-        raise CloudfitInputError("zero vector", file=file, key="sun.direction", expected="a non-zero vector", got=s.direction)
-    for i, c in enumerate(cameras or [parts["camera"]]):
-        where = "camera" if cameras is None else f"camera[{i}]"
-        if math.dist(c.position, c.look_at) < 1e-9:
-            raise CloudfitInputError("camera position equals look_at", file=file, key=f"{where}.look_at",
-                                     expected="a point different from camera.position", got=c.look_at)
-        fwd = np.subtract(c.look_at, c.position)
-        if np.linalg.norm(np.cross(fwd, c.up)) < 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(c.up), 1e-30):
-            raise CloudfitInputError("camera up is parallel to the view direction", file=file, key=f"{where}.up",
-                                     expected="a vector not parallel to look_at - position", got=c.up)
-    return SceneConfig(**parts, base_dir=base_dir or Path("."), source=file, cameras=cameras)
-
-
-def _check_ball(ball: Any, i: int, file: str | None) -> None:
-    where = f"density.metaballs[{i}]"
-    if not isinstance(ball, dict):
-        raise CloudfitInputError("must be a table", file=file, key=where, expected="{centre, radius, density}", got=ball)
-    for k in ball:
-        if k not in ("centre", "radius", "density"):
-            raise CloudfitInputError("unknown key", file=file, key=f"{where}.{k}", fix="known keys: centre, radius, density")
-    for k in ("centre", "radius", "density"):
-        if k not in ball:
-            raise CloudfitInputError("missing key", file=file, key=f"{where}.{k}", fix=f"add {k} to the ball")
-    from cloudfit.config import _check_value
-
-    _check_value(ball["centre"], dict(kind="vec3", min=-1e6, max=1e6, min_exclusive=False, max_exclusive=False, choices=None,
-                                      unit="km"), f"{where}.centre", file)
-    _check_value(ball["radius"], dict(kind="float", min=0.0, max=1e6, min_exclusive=True, max_exclusive=False, choices=None,
-                                      unit="km"), f"{where}.radius", file)
-    _check_value(ball["density"], dict(kind="float", min=0.0, max=1e6, min_exclusive=False, max_exclusive=False, choices=None,
-                                       unit=""), f"{where}.density", file)
+    scene: SceneFile = SceneFile.load(data, file=file)
+    cameras = list(scene.camera) if isinstance(scene.camera, list) else None
+    camera = cameras[0] if cameras else cast(CameraSection, scene.camera)
+    return SceneConfig(density=scene.density, medium=scene.medium, sun=scene.sun, sky=scene.sky, camera=camera,
+                       render=scene.render, output=scene.output, base_dir=base_dir or Path("."), source=file,
+                       cameras=cameras)
 
 
 def load_scene(path: str | Path) -> SceneConfig:
@@ -294,9 +318,9 @@ def resolve_device(name: str) -> torch.device:
 def load_metaball_arrays(cfg: SceneConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     d = cfg.density
     if d.metaballs is not None:
-        c = np.array([b["centre"] for b in d.metaballs], dtype=np.float64).reshape(-1, 3)
-        r = np.array([b["radius"] for b in d.metaballs], dtype=np.float64)
-        s = np.array([b["density"] for b in d.metaballs], dtype=np.float64)
+        c = np.array([b.centre for b in d.metaballs], dtype=np.float64).reshape(-1, 3)
+        r = np.array([b.radius for b in d.metaballs], dtype=np.float64)
+        s = np.array([b.density for b in d.metaballs], dtype=np.float64)
         return c, r, s
     if d.metaballs_file is not None:
         from cloudfit.gridio import load_metaballs
@@ -369,15 +393,9 @@ def build_scene(cfg: SceneConfig, device: torch.device | str | None = None, dtyp
         sun = Sun(sun_dir, sky.sun_irradiance())
     c = cfg.camera
     camera = PinholeCamera(t(c.position), t(c.look_at), t(c.up), c.fov_deg, c.width, c.height)
-    r = cfg.render
-    settings = RenderSettings(step_voxels=r.step_voxels, multiple_scattering=r.multiple_scattering,
-                              sky_elements=r.sky_elements, sky_view_grid=r.sky_view_grid,
-                              pattern_size=r.pattern_size, pattern_ratio=r.pattern_ratio,
-                              pattern_paths=r.pattern_paths, pattern_seed=r.pattern_seed,
-                              ms_downsample=r.ms_downsample, max_order=r.max_order,
-                              aerial_perspective=r.aerial_perspective, first_order=r.first_order,
-                              sun_near_voxels=r.sun_near_voxels, ordinates_n=r.ordinates_n,
-                              ordinates_tol=r.ordinates_tol)
+    # every [render] key that RenderSettings has (dtype and device are build_scene's own)
+    known = RenderSettings.__dataclass_fields__
+    settings = RenderSettings(**{k: v for k, v in cfg.render.model_dump().items() if k in known})
     return SceneTensors(grid, medium, sun, sky, camera, settings, metaballs)
 
 
@@ -412,20 +430,3 @@ def atmosphere_sky(sun_direction, spec: GridSpec, altitude_km: float, ground_alb
     albedo = torch.as_tensor(float(ground_albedo), dtype=sun_direction.dtype, device=sun_direction.device)
     sky = AtmosphereSky(sun_direction, altitude_km=cloud_z + altitude_km, ground_albedo=albedo, atmosphere=atmosphere)
     return sky if scale == 1.0 else ScaledSky(sky, scale)
-
-
-def scene_format_markdown() -> str:
-    """The key-by-key table of docs/scene-format.md."""
-    lines = []
-    for name, cls in SECTIONS.items():
-        req = " (required)" if name in REQUIRED_SECTIONS else ""
-        lines.append(f"\n### [{name}]{req}\n")
-        lines.append("| key | type | default | unit | meaning |")
-        lines.append("|---|---|---|---|---|")
-        for key, kind, default, unit, doc in section_doc(cls):
-            lines.append(f"| `{key}` | {kind} | `{default}` | {unit} | {doc} |")
-    return "\n".join(lines) + "\n"
-
-
-if __name__ == "__main__":  # pragma: no cover
-    print(scene_format_markdown())

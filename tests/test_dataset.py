@@ -142,14 +142,14 @@ def test_default_config_is_valid_and_documented():
     assert D.parse_config(cfg.to_dict()).to_dict() == cfg.to_dict()  # round trip
     md = D.config_markdown()
     for name, cls in D.SECTIONS.items():
-        for f in __import__("dataclasses").fields(cls):
-            assert f"`{f.name}`" in md, (name, f.name)
+        for key in cls.model_fields:
+            assert f"`{key}`" in md, (name, key)
     doc = (ROOT / "docs" / "dataset.md")
     if doc.exists():
         text = doc.read_text()
         for name, cls in D.SECTIONS.items():
-            for f in __import__("dataclasses").fields(cls):
-                assert f"`{f.name}`" in text, f"docs/dataset.md misses [{name}] {f.name}"
+            for key in cls.model_fields:
+                assert f"`{key}`" in text, f"docs/dataset.md misses [{name}] {key}"
 
 
 def test_distributions_forms():

@@ -208,13 +208,15 @@ def test_photo_target_mask_and_override(tmp_path):
 
 
 def test_fitting_docs_list_every_option():
-    """docs/fitting.md's option table is options_markdown() (regenerate it when an option changes)."""
+    """docs/fitting.md's option table is generated from FitOptions (``python -m cloudfit.config_docs``)."""
     from pathlib import Path
 
-    from cloudfit.fit.options import options_markdown
+    from cloudfit.config_docs import options_table
+    from cloudfit.fit.options import FitOptions
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "fitting.md").read_text()
-    assert options_markdown() in doc, "regenerate the option table of docs/fitting.md from options_markdown()"
+    assert options_table().strip() in doc, "regenerate the option table of docs/fitting.md: python -m cloudfit.config_docs"
+    assert all(f"| `{name}` |" in doc for name in FitOptions.model_fields)
 
 
 def test_photo_render_settings_follow_the_options():

@@ -39,9 +39,7 @@ small_sizes = st.one_of(st.integers(-3, 24), st.sampled_from([0, 10**9, 2.5, "8"
 
 
 def _keys_of(section: str) -> list[str]:
-    import dataclasses
-
-    return [f.name for f in dataclasses.fields(SECTIONS[section])] + ["not_a_key"]
+    return list(SECTIONS[section].model_fields) + ["not_a_key"]
 
 
 @st.composite

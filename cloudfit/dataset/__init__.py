@@ -29,8 +29,8 @@ Public API: ``load_config``, ``parse_config``, ``DEFAULT_CONFIG_TOML``, ``draw_p
 
 Modules (everything is re-exported here, so ``import cloudfit.dataset as D; D.generate(...)``)::
 
-    distributions.py  Dist: the distribution of one drawn parameter and its TOML forms
-    config.py         the config sections, parse_config, load_config, DEFAULT_CONFIG_TOML, config_markdown
+    distributions.py  Dist: the distribution of one drawn parameter and its TOML forms; Drawn: its schema
+    config.py         the config sections (schema), parse_config, load_config, DEFAULT_CONFIG_TOML, drawn_keys
     sampling.py       sample_id, draw_parameters, scene_dict, sample_scene, _probe_scene
     sample.py         render_sample_files (one sample's render and encoding), SampleFiles, code_version
     store.py          commit_sample, prepare_output, scan_samples, the lock, the manifest, verify
@@ -42,18 +42,17 @@ Modules (everything is re-exported here, so ``import cloudfit.dataset as D; D.ge
 from __future__ import annotations
 
 from cloudfit.dataset.distributions import (
-    Dist, dist, _is_num as _is_num, _parse_dist as _parse_dist, _parse_range as _parse_range,
+    Dist, Drawn, _is_num as _is_num, _parse_dist as _parse_dist, _parse_range as _parse_range,
 )
 from cloudfit.dataset.config import (
-    CameraDistSection, CloudSection, DEFAULT_CONFIG_TOML, DatasetConfig, DatasetSection, MediumDistSection,
-    OutputDistSection, RenderDistSection, SECTIONS, SkyDistSection, SunDistSection, config_markdown,
-    load_config, parse_config, _check_choices as _check_choices, _check_combinations as _check_combinations,
-    _cloud_types as _cloud_types, _ms_methods as _ms_methods, _parse_section as _parse_section,
+    CameraDistSection, CloudSection, DEFAULT_CONFIG_TOML, DatasetConfig, DatasetFile, DatasetSection,
+    MediumDistSection, OutputDistSection, RenderDistSection, SECTIONS, SkyDistSection, SunDistSection,
+    config_markdown, drawn_keys, load_config, parse_config, _cloud_types as _cloud_types, _ms_methods as _ms_methods,
     _phase_models as _phase_models,
 )
 from cloudfit.dataset.sampling import (
     ID_DIGITS, draw_parameters, sample_id, sample_scene, scene_dict, _probe_scene as _probe_scene,
-    _rng as _rng, _scattering_angle_deg as _scattering_angle_deg, _scene_kind as _scene_kind,
+    _rng as _rng, _scattering_angle_deg as _scattering_angle_deg,
 )
 from cloudfit.dataset.sample import (
     SAMPLE_FILES, SampleFiles, code_version, render_sample_files, _CODE_MODULES as _CODE_MODULES,
@@ -79,12 +78,12 @@ from cloudfit.dataset.cli import (
 )
 
 __all__ = [
-    "CameraDistSection", "CloudSection", "DEFAULT_CONFIG_TOML", "DatasetConfig", "DatasetError",
-    "DatasetSection", "Dist", "FORMAT_VERSION", "GenerateReport", "ID_DIGITS", "InProcessRunner",
+    "CameraDistSection", "CloudSection", "DEFAULT_CONFIG_TOML", "DatasetConfig", "DatasetError", "DatasetFile",
+    "DatasetSection", "Dist", "Drawn", "FORMAT_VERSION", "GenerateReport", "ID_DIGITS", "InProcessRunner",
     "MediumDistSection", "OutputDistSection", "ProcessPoolRunner", "RayRunner", "RenderDistSection", "Runner",
     "SAMPLE_FILES", "SECTIONS", "SampleFiles", "SkyDistSection", "SunDistSection", "VerifyReport",
-    "add_generate_arguments", "code_version", "commit_sample", "config_markdown", "default_workers", "dist",
-    "draw_parameters", "generate", "generate_command", "load_config", "make_runner", "parse_config",
+    "add_generate_arguments", "code_version", "commit_sample", "config_markdown", "default_workers",
+    "draw_parameters", "drawn_keys", "generate", "generate_command", "load_config", "make_runner", "parse_config",
     "prepare_output", "read_manifest", "render_sample", "render_sample_files", "sample_id", "sample_scene",
     "scan_samples", "scene_dict", "tomllib_dumps", "verify", "write_manifest",
 ]

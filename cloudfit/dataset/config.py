@@ -1,17 +1,20 @@
-"""The dataset config: its sections (every key, default, unit, doc), validation, the embedded
-default config and the key tables of docs/dataset.md."""
+"""The dataset config: its sections (the schema: every key, default, unit, limits, doc), validation,
+the embedded default config. docs/dataset.md's key tables are generated from the sections
+(``python -m cloudfit.config_docs``)."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, ClassVar, Literal
 
-from cloudfit.config import apply_set, parse_section, section_doc, spec
-from cloudfit.dataset.distributions import Dist, _parse_dist, dist
+from pydantic import BaseModel, model_validator
+
+from cloudfit.config import RGB, Schema, apply_set, fail, key
+from cloudfit.dataset.distributions import Dist, Drawn
 from cloudfit.errors import CloudfitInputError
 
 
@@ -33,94 +36,138 @@ def _ms_methods() -> tuple[str, ...]:
     return tuple(MULTIPLE_SCATTERING_METHODS)
 
 
-@dataclass
-class DatasetSection:
-    seed: int = spec("int", 0, min=0, doc="global seed; sample i is drawn from numpy SeedSequence([seed, i])")
-    num_samples: int = spec("int", 16, min=1, max=100_000_000, doc="number of samples (ids 0 .. num_samples-1)")
-    name: str = spec("str", "cloudfit-synthetic", doc="free text stored in dataset.json")
+class DatasetSection(Schema):
+    section: ClassVar[str] = "dataset"
+
+    seed: int = key(0, "global seed; sample i is drawn from numpy SeedSequence([seed, i])", ge=0)
+    num_samples: int = key(16, "number of samples (ids 0 .. num_samples-1)", ge=1, le=100_000_000)
+    name: str = key("cloudfit-synthetic", "free text stored in dataset.json")
 
 
-@dataclass
-class CloudSection:
-    type: Dist = dist("str", ["cumulus", "towering_cumulus"], choices=None, doc=(
+class CloudSection(Schema):
+    section: ClassVar[str] = "cloud"
+
+    type: Annotated[Dist, Drawn(str, choices=_cloud_types)] = key(["cumulus", "towering_cumulus"], (
         "cloud type(s): cumulus, towering_cumulus, cumulonimbus"))
-    n_balls: Dist = dist("int", [50, 150], min=1, max=100_000, doc=(
+    n_balls: Annotated[Dist, Drawn(int, ge=1, le=100_000)] = key([50, 150], (
         "total metaballs (base + grown); >= the type's base balls (9, 15, 44)"))
-    levels: Dist = dist("int", 2, min=0, max=12, doc="fractal growth levels")
-    flat_bottom: Dist = dist("float", 0.9, min=0.0, max=1.0, doc="suppression of growth on downward faces (0..1)")
-    mc_resolution: int = spec("int", 32, min=8, max=512, doc="marching-cubes voxels along the longest axis during growth")
-    resolution: int = spec("int", 48, min=4, max=1024, doc="density voxels along the cloud's longest axis for rendering")
-    density_scale: Dist = dist("float", 1.0, min=0.0, min_exclusive=True, doc="multiplies every ball's density")
+    levels: Annotated[Dist, Drawn(int, ge=0, le=12)] = key(2, "fractal growth levels")
+    flat_bottom: Annotated[Dist, Drawn(float, ge=0.0, le=1.0)] = key(0.9, "suppression of growth on downward faces (0..1)")
+    mc_resolution: int = key(32, "marching-cubes voxels along the longest axis during growth", ge=8, le=512)
+    resolution: int = key(48, "density voxels along the cloud's longest axis for rendering", ge=4, le=1024)
+    density_scale: Annotated[Dist, Drawn(float, gt=0.0)] = key(1.0, "multiplies every ball's density")
 
 
-@dataclass
-class MediumDistSection:
-    extinction_scale: Dist = dist("float", {"log_uniform": [20.0, 80.0]}, min=0.0, min_exclusive=True, unit="km^-1",
-                                  doc="extinction per unit density")
-    albedo: Dist = dist("float", [0.95, 1.0], min=0.0, max=1.0, doc="single-scattering albedo")
-    g: Dist = dist("float", [0.75, 0.9], min=-1.0, max=1.0, min_exclusive=True, max_exclusive=True,
-                   doc="phase asymmetry (Cornette-Shanks g of the paper)")
-    phase: Dist = dist("str", "cornette_shanks", doc="phase function model(s), see docs/scene-format.md")
-    rayleigh_fraction: Dist = dist("float", 0.05, min=0.0, max=1.0, doc="weight of the Rayleigh lobe")
+class MediumDistSection(Schema):
+    section: ClassVar[str] = "medium"
+
+    extinction_scale: Annotated[Dist, Drawn(float, gt=0.0)] = key({"log_uniform": [20.0, 80.0]}, (
+        "extinction per unit density"), unit="km^-1")
+    albedo: Annotated[Dist, Drawn(float, ge=0.0, le=1.0)] = key([0.95, 1.0], "single-scattering albedo")
+    g: Annotated[Dist, Drawn(float, gt=-1.0, lt=1.0)] = key([0.75, 0.9], "phase asymmetry (Cornette-Shanks g of the paper)")
+    phase: Annotated[Dist, Drawn(str, choices=_phase_models)] = key("cornette_shanks", (
+        "phase function model(s), see docs/scene-format.md"))
+    rayleigh_fraction: Annotated[Dist, Drawn(float, ge=0.0, le=1.0)] = key(0.05, "weight of the Rayleigh lobe")
 
 
-@dataclass
-class SunDistSection:
-    elevation_deg: Dist = dist("float", [10.0, 70.0], min=-90.0, max=90.0, unit="deg", doc="sun elevation above the horizon")
-    azimuth_deg: Dist = dist("float", [0.0, 360.0], unit="deg", doc="sun azimuth, counter-clockwise from +x")
-    intensity: Dist = dist("float", 1.0, min=0.0, unit="x irradiance", doc="multiplies irradiance (sky.model = constant)")
-    irradiance: list = spec("rgb", [1.0, 1.0, 1.0], min=0.0, unit="radiance x sr", doc=(
-        "RGB sun irradiance at intensity 1 (sky.model = constant)"))
+class SunDistSection(Schema):
+    section: ClassVar[str] = "sun"
+
+    elevation_deg: Annotated[Dist, Drawn(float, ge=-90.0, le=90.0)] = key([10.0, 70.0], "sun elevation above the horizon",
+                                                                          unit="deg")
+    azimuth_deg: Annotated[Dist, Drawn(float)] = key([0.0, 360.0], "sun azimuth, counter-clockwise from +x", unit="deg")
+    intensity: Annotated[Dist, Drawn(float, ge=0.0)] = key(1.0, "multiplies irradiance (sky.model = constant)",
+                                                           unit="x irradiance")
+    irradiance: RGB = key([1.0, 1.0, 1.0], "RGB sun irradiance at intensity 1 (sky.model = constant)", unit="radiance x sr")
 
 
-@dataclass
-class SkyDistSection:
-    model: Dist = dist("str", "constant", choices=("constant", "atmosphere"), doc="constant or atmosphere (Rayleigh + Mie)")
-    radiance: list = spec("rgb", [0.05, 0.08, 0.15], min=0.0, unit="radiance", doc="constant sky radiance at brightness 1")
-    brightness: Dist = dist("float", [0.5, 1.5], min=0.0, unit="x radiance", doc="multiplies the constant sky radiance")
-    altitude_km: Dist = dist("float", 0.0, min=-0.4, max=50.0, unit="km", doc="altitude of z = 0 (sky.model = atmosphere)")
-    ground_albedo: Dist = dist("float", 0.1, min=0.0, max=1.0, doc="grey ground albedo (sky.model = atmosphere)")
+class SkyDistSection(Schema):
+    section: ClassVar[str] = "sky"
+
+    model: Annotated[Dist, Drawn(str, choices=("constant", "atmosphere"))] = key("constant", (
+        "constant or atmosphere (Rayleigh + Mie)"))
+    radiance: RGB = key([0.05, 0.08, 0.15], "constant sky radiance at brightness 1", unit="radiance")
+    brightness: Annotated[Dist, Drawn(float, ge=0.0)] = key([0.5, 1.5], "multiplies the constant sky radiance",
+                                                            unit="x radiance")
+    altitude_km: Annotated[Dist, Drawn(float, ge=-0.4, le=50.0)] = key(0.0, "altitude of z = 0 (sky.model = atmosphere)",
+                                                                       unit="km")
+    ground_albedo: Annotated[Dist, Drawn(float, ge=0.0, le=1.0)] = key(0.1, "grey ground albedo (sky.model = atmosphere)")
 
 
-@dataclass
-class CameraDistSection:
-    azimuth_deg: Dist = dist("float", [0.0, 360.0], unit="deg", doc="direction from the cloud centre to the eye, ccw from +x")
-    elevation_deg: Dist = dist("float", [-10.0, 15.0], min=-89.0, max=89.0, unit="deg", doc=(
-        "eye elevation seen from the cloud centre"))
-    fill: Dist = dist("float", [0.6, 0.95], min=0.05, max=1.5, doc=(
+class CameraDistSection(Schema):
+    section: ClassVar[str] = "camera"
+
+    azimuth_deg: Annotated[Dist, Drawn(float)] = key([0.0, 360.0], "direction from the cloud centre to the eye, ccw from +x",
+                                                     unit="deg")
+    elevation_deg: Annotated[Dist, Drawn(float, ge=-89.0, le=89.0)] = key([-10.0, 15.0], (
+        "eye elevation seen from the cloud centre"), unit="deg")
+    fill: Annotated[Dist, Drawn(float, ge=0.05, le=1.5)] = key([0.6, 0.95], (
         "share of the vertical field of view the cloud's bounding sphere fills"))
-    fov_deg: Dist = dist("float", 40.0, min=1.0, max=120.0, unit="deg", doc="vertical field of view")
-    width: int = spec("int", 64, min=8, max=4096, unit="px", doc="image width")
-    height: int = spec("int", 64, min=8, max=4096, unit="px", doc="image height")
-    min_height_km: float = spec("float", 0.05, unit="km", doc="eyes below this height are raised to it")
+    fov_deg: Annotated[Dist, Drawn(float, ge=1.0, le=120.0)] = key(40.0, "vertical field of view", unit="deg")
+    width: int = key(64, "image width", unit="px", ge=8, le=4096)
+    height: int = key(64, "image height", unit="px", ge=8, le=4096)
+    min_height_km: float = key(0.05, "eyes below this height are raised to it", unit="km")
 
 
-@dataclass
-class RenderDistSection:
-    multiple_scattering: Dist = dist("str", "diffusion", doc=(
-        "none, reference_pattern, diffusion, reference_pattern+diffusion, auto"))
-    step_voxels: float = spec("float", 0.5, min=0.0, min_exclusive=True, doc="ray-march step in voxel edges")
-    sky_elements: int = spec("int", 0, min=0, doc="sky elements for sky light on the cloud (0 = off; 6, 14, 26)")
-    max_order: int = spec("int", 3, min=1, max=64, doc="highest order of the reference pattern")
-    pattern_size: int = spec("int", 11, min=3, max=41, doc="reference pattern sample space in voxels")
-    pattern_ratio: float = spec("float", 0.8, min=0.0, max=1.0, min_exclusive=True, doc="kept share of the pattern's paths")
-    ms_downsample: int = spec("int", 2, min=1, max=8, doc="multiple scattering on a grid this many times coarser")
-    aerial_perspective: bool = spec("bool", True, doc="air between cloud and eye (sky.model = atmosphere)")
-    dtype: str = spec("str", "float32", choices=("float32", "float64"), doc="tensor precision")
+class RenderDistSection(Schema):
+    section: ClassVar[str] = "render"
+
+    multiple_scattering: Annotated[Dist, Drawn(str, choices=_ms_methods)] = key("diffusion", (
+        "method(s) for orders >= 2 (docs/scene-format.md)"))
+    step_voxels: float = key(0.5, "ray-march step in voxel edges", gt=0.0)
+    sky_elements: Literal[0, 6, 14, 18, 26] = key(0, "sky elements for sky light on the cloud (0 = off; 6, 14, 18, 26)")
+    max_order: int = key(3, "highest order of the reference pattern", ge=1, le=64)
+    pattern_size: int = key(11, "reference pattern sample space in voxels", ge=3, le=41)
+    pattern_ratio: float = key(0.8, "kept share of the pattern's paths", gt=0.0, le=1.0)
+    ms_downsample: int = key(2, "multiple scattering on a grid this many times coarser", ge=1, le=8)
+    aerial_perspective: bool = key(True, "air between cloud and eye (sky.model = atmosphere)")
+    dtype: Literal["float32", "float64"] = key("float32", "tensor precision")
 
 
-@dataclass
-class OutputDistSection:
-    png: bool = spec("bool", True, doc="write image.png (sRGB preview) and mask.png")
-    exposure: float = spec("float", 1.0, unit="stops", doc="PNG exposure (2^exposure x linear), the same for every sample")
-    auto_exposure: bool = spec("bool", False, doc="per-image automatic PNG exposure instead (stored as label png_exposure)")
-    aovs: bool = spec("bool", True, doc="write depth, mask and per-order radiance layers into image.exr")
-    mask_alpha: float = spec("float", 0.05, min=0.0, max=1.0, min_exclusive=True, max_exclusive=True,
-                             doc="cloud mask = alpha > mask_alpha")
-    fsync: bool = spec("bool", True, doc="fsync each sample before it is renamed into place (power-loss safety)")
+class OutputDistSection(Schema):
+    section: ClassVar[str] = "output"
+
+    png: bool = key(True, "write image.png (sRGB preview) and mask.png")
+    exposure: float = key(1.0, "PNG exposure (2^exposure x linear), the same for every sample", unit="stops")
+    auto_exposure: bool = key(False, "per-image automatic PNG exposure instead (stored as label png_exposure)")
+    aovs: bool = key(True, "write depth, mask and per-order radiance layers into image.exr")
+    mask_alpha: float = key(0.05, "cloud mask = alpha > mask_alpha", gt=0.0, lt=1.0)
+    fsync: bool = key(True, "fsync each sample before it is renamed into place (power-loss safety)")
 
 
-SECTIONS: dict[str, type] = {
+class DatasetFile(Schema):
+    """A whole dataset config (its JSON schema: ``DatasetFile.model_json_schema()``); every section is optional."""
+
+    of_sections: ClassVar[bool] = True
+
+    dataset: DatasetSection = key({}, "the dataset")
+    cloud: CloudSection = key({}, "the clouds")
+    medium: MediumDistSection = key({}, "their optical properties")
+    sun: SunDistSection = key({}, "the sun")
+    sky: SkyDistSection = key({}, "the sky")
+    camera: CameraDistSection = key({}, "the camera")
+    render: RenderDistSection = key({}, "render settings")
+    output: OutputDistSection = key({}, "what each sample writes")
+
+    @model_validator(mode="after")
+    def _possible(self) -> "DatasetFile":
+        """Combinations no sample could satisfy (e.g. fewer balls than a cloud type's base balls)."""
+        from cloudfit.modelling import CLOUD_TYPES
+
+        types = self.cloud.type.support()
+        need = max(CLOUD_TYPES[t].n_base for t in types)
+        if min(self.cloud.n_balls.support()) < need:
+            worst = max(types, key=lambda t: CLOUD_TYPES[t].n_base)
+            raise fail("impossible range", key="cloud.n_balls", got=self.cloud.n_balls.to_toml(),
+                       expected=f"at least {need} balls (the base balls of {worst!r})",
+                       fix=f"raise the lower bound to >= {need} or drop {worst!r} from cloud.type")
+        fov_hi, fill_hi = max(self.camera.fov_deg.support()), max(self.camera.fill.support())
+        if fov_hi * fill_hi >= 179.0:
+            raise fail("impossible range", key="camera.fill", expected="fov_deg x fill < 179 deg", got=[fov_hi, fill_hi])
+        return self
+
+
+SECTIONS: dict[str, type[Schema]] = {
     "dataset": DatasetSection,
     "cloud": CloudSection,
     "medium": MediumDistSection,
@@ -130,6 +177,14 @@ SECTIONS: dict[str, type] = {
     "render": RenderDistSection,
     "output": OutputDistSection,
 }
+
+
+def drawn_keys(sec: BaseModel) -> Iterator[tuple[str, Dist, Drawn]]:
+    """(key, distribution, its schema) of every drawn key of a section."""
+    for name, info in type(sec).model_fields.items():
+        drawn = next((m for m in info.metadata if isinstance(m, Drawn)), None)
+        if drawn is not None:
+            yield name, getattr(sec, name), drawn
 
 
 @dataclass
@@ -146,23 +201,7 @@ class DatasetConfig:
 
     def to_dict(self) -> dict:
         """Plain TOML-able dictionary with every default filled in (parse_config(to_dict()) == self)."""
-        out: dict[str, dict] = {}
-        for name in SECTIONS:
-            sec = getattr(self, name)
-            d = {}
-            for f in dataclasses.fields(sec):
-                v = getattr(sec, f.name)
-                if isinstance(v, Dist):
-                    v = v.to_toml()
-                if v is not None:
-                    d[f.name] = v
-            out[name] = d
-        return out
-
-
-def _parse_section(cls, data: Any, section: str, file: str | None):
-    """``cloudfit.config.parse_section`` (unknown keys rejected) with drawn parameters (``dist_*``)."""
-    return parse_section(cls, data, section, file, extra_kinds={"dist_": _parse_dist})
+        return {name: getattr(self, name).model_dump(exclude_none=True) for name in SECTIONS}
 
 
 def parse_config(data: dict, file: str | None = None) -> DatasetConfig:
@@ -170,43 +209,8 @@ def parse_config(data: dict, file: str | None = None) -> DatasetConfig:
     combinations (e.g. fewer balls than a cloud type's base balls) all raise ``CloudfitInputError``."""
     if not isinstance(data, dict):
         raise CloudfitInputError("a dataset config must be a table of sections", file=file)
-    for key in data:
-        if key not in SECTIONS:
-            raise CloudfitInputError("unknown section", file=file, key=key, fix="known sections: " + ", ".join(SECTIONS))
-    parts = {name: _parse_section(cls, data.get(name), name, file) for name, cls in SECTIONS.items()}
-    cfg = DatasetConfig(**parts, source=file)
-    _check_combinations(cfg, file)
-    return cfg
-
-
-def _check_choices(d: Dist, allowed: tuple, where: str, file: str | None) -> None:
-    for v in d.values:
-        if v not in allowed:
-            raise CloudfitInputError("invalid value", file=file, key=where, expected="one of " + ", ".join(map(repr, allowed)),
-                                     got=v)
-
-
-def _check_combinations(cfg: DatasetConfig, file: str | None) -> None:
-    from cloudfit.modelling import CLOUD_TYPES
-
-    _check_choices(cfg.cloud.type, _cloud_types(), "cloud.type", file)
-    _check_choices(cfg.medium.phase, _phase_models(), "medium.phase", file)
-    _check_choices(cfg.render.multiple_scattering, _ms_methods(), "render.multiple_scattering", file)
-    types = cfg.cloud.type.support()
-    need = max(CLOUD_TYPES[t].n_base for t in types)
-    lo = min(cfg.cloud.n_balls.support())
-    if lo < need:
-        worst = max(types, key=lambda t: CLOUD_TYPES[t].n_base)
-        raise CloudfitInputError("impossible range", file=file, key="cloud.n_balls",
-                                 expected=f"at least {need} balls (the base balls of {worst!r})", got=cfg.cloud.n_balls.to_toml(),
-                                 fix=f"raise the lower bound to >= {need} or drop {worst!r} from cloud.type")
-    c = cfg.camera
-    if c.width * c.height > 4096 * 4096:  # pragma: no cover - each is already <= 4096
-        raise CloudfitInputError("image too large", file=file, key="camera.width")
-    fov_hi, fill_hi = max(c.fov_deg.support()), max(c.fill.support())
-    if fov_hi * fill_hi >= 179.0:
-        raise CloudfitInputError("impossible range", file=file, key="camera.fill",
-                                 expected="fov_deg x fill < 179 deg", got=[fov_hi, fill_hi])
+    cfg: DatasetFile = DatasetFile.load(data, file=file)
+    return DatasetConfig(**{name: getattr(cfg, name) for name in SECTIONS}, source=file)
 
 
 def load_config(path: str | os.PathLike | None = None, overrides: dict | None = None,
@@ -284,15 +288,7 @@ exposure = 1.0
 
 
 def config_markdown() -> str:
-    """The key tables of docs/dataset.md."""
-    lines = []
-    for name, cls in SECTIONS.items():
-        lines.append(f"\n### [{name}]\n")
-        lines.append("| key | drawn? | default | unit | meaning |")
-        lines.append("|---|---|---|---|---|")
-        for key, kind, default, unit, doc in section_doc(cls):
-            drawn = "yes" if kind.startswith("dist_") else kind
-            if default.startswith("{") or default.startswith("["):
-                default = default.replace("'", '"')
-            lines.append(f"| `{key}` | {drawn} | `{default}` | {unit} | {doc} |")
-    return "\n".join(lines) + "\n"
+    """The key tables of docs/dataset.md (``cloudfit.config_docs``)."""
+    from cloudfit.config_docs import dataset_tables
+
+    return dataset_tables()

@@ -3,15 +3,13 @@ labels, and the dry check of the scenes a config can draw."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import zlib
 from typing import Any
 
 import numpy as np
 
-from cloudfit.dataset.config import DatasetConfig
-from cloudfit.dataset.distributions import Dist
+from cloudfit.dataset.config import DatasetConfig, drawn_keys
 
 ID_DIGITS = 7
 
@@ -28,12 +26,9 @@ def draw_parameters(cfg: DatasetConfig, global_seed: int, index: int) -> dict[st
     """Every drawn parameter of sample ``index`` (one independent stream per parameter)."""
     out: dict[str, Any] = {}
     for section in ("cloud", "medium", "sun", "sky", "camera", "render"):
-        sec = getattr(cfg, section)
-        for f in dataclasses.fields(sec):
-            v = getattr(sec, f.name)
-            if isinstance(v, Dist):
-                name = f"{section}.{f.name}"
-                out[name] = v.draw(_rng(global_seed, index, name), integer=f.metadata["kind"] == "dist_int")
+        for key, dist, drawn in drawn_keys(getattr(cfg, section)):
+            name = f"{section}.{key}"
+            out[name] = dist.draw(_rng(global_seed, index, name), integer=drawn.base is int)
     seeds = _rng(global_seed, index, "seeds").integers(0, 2**31 - 1, size=2)
     out["cloud.seed"] = int(seeds[0])
     out["render.pattern_seed"] = int(seeds[1])
@@ -47,15 +42,6 @@ def _scattering_angle_deg(sun_el: float, sun_az: float, eye: np.ndarray, centre:
     to_eye = to_eye / np.linalg.norm(to_eye)
     # light travels sun -> cloud -> eye: angle between propagation directions -to_sun and to_eye
     return float(math.degrees(math.acos(float(np.clip(np.dot(-to_sun, to_eye), -1.0, 1.0)))))
-
-
-def _scene_kind(section: str, key: str) -> str:
-    from cloudfit import scene as scene_mod
-
-    for f in dataclasses.fields(scene_mod.SECTIONS[section]):
-        if f.name == key:
-            return f.metadata["kind"]
-    raise KeyError(f"{section}.{key}")  # pragma: no cover - the scene format lost a key
 
 
 def scene_dict(cfg: DatasetConfig, p: dict[str, Any], balls, position, look_at) -> dict:
@@ -83,9 +69,8 @@ def scene_dict(cfg: DatasetConfig, p: dict[str, Any], balls, position, look_at) 
     if p["sky.model"] == "constant":
         scene["sky"] = {"model": "constant", "radiance": [float(x) * p["sky.brightness"] for x in cfg.sky.radiance]}
     else:
-        g = float(p["sky.ground_albedo"])
         scene["sky"] = {"model": "atmosphere", "altitude_km": float(p["sky.altitude_km"]),
-                        "ground_albedo": [g, g, g] if _scene_kind("sky", "ground_albedo") == "rgb" else g}
+                        "ground_albedo": float(p["sky.ground_albedo"])}
     if not cfg.output.auto_exposure:
         scene["output"]["exposure"] = float(cfg.output.exposure)
     return scene
@@ -142,12 +127,10 @@ def _probe_scene(cfg: DatasetConfig) -> None:
     base = draw_parameters(cfg, cfg.dataset.seed, 0)
     variants = [base]
     for section in ("cloud", "medium", "sun", "sky", "camera", "render"):
-        sec = getattr(cfg, section)
-        for f in dataclasses.fields(sec):
-            v = getattr(sec, f.name)
-            if isinstance(v, Dist) and v.kind != "fixed":
-                for x in v.support():
-                    variants.append({**base, f"{section}.{f.name}": x})
+        for key, dist, _ in drawn_keys(getattr(cfg, section)):
+            if dist.kind != "fixed":
+                for x in dist.support():
+                    variants.append({**base, f"{section}.{key}": x})
     for p in variants:
         parse_scene(scene_dict(cfg, p, ball, [0.0, -5.0, 1.5], [0.0, 0.0, 1.5]),
                     file=f"{cfg.source or 'config'} (the scenes it draws)")

@@ -104,7 +104,7 @@ def build_model(target: Target, options: FitOptions):
         sky_med = np.median(target.background.reshape(-1, 3), 0) if target.background is not None else [0.05, 0.08, 0.15]
         sky = ConstantSky(torch.tensor(np.asarray(sky_med, dtype=np.float64)))
         settings = fit_render_settings(RenderSettings(), options if options.model != "scene" else
-                                       dataclasses.replace(options, model="full"), sky)
+                                       options.replace(model="full"), sky)
         sun_irr = torch.ones(3, dtype=torch.float64)
         sun_dir = None
         phase, rf = "cornette_shanks", 0.05

@@ -1,251 +1,207 @@
-"""Typed fit options (a dataclass that rejects unknown keys), from TOML, a dict or ``--set key=value``."""
+"""Typed fit options (a ``cloudfit.config.Schema``: unknown keys rejected, every value checked), from
+TOML, a dict or ``--set key=value``. docs/fitting.md's option table is generated from the fields
+(``python -m cloudfit.config_docs``)."""
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
+from pydantic import Field, field_validator, model_validator
+
+from cloudfit.config import Schema, fail, key
 from cloudfit.errors import CloudfitInputError
 
-SOLVERS = ("adam", "lbfgs", "lm", "dogleg", "gauss_newton", "bfgs")
+Solver = Literal["adam", "lbfgs", "lm", "dogleg", "gauss_newton", "bfgs"]
+MsMethod = Literal["diffusion", "reference_pattern+diffusion", "discrete_ordinates", "auto"]
+SOLVERS: tuple[str, ...] = get_args(Solver)
 TORCH_SOLVERS = ("adam", "lbfgs")
 JAX_SOLVERS = ("lm", "dogleg", "gauss_newton", "bfgs")
 LOSS_MASKS = ("all", "cloud", "dilated")
 MODELS = ("full", "single", "scene")
-MS_METHODS = ("diffusion", "reference_pattern+diffusion", "discrete_ordinates", "auto")
+MS_METHODS: tuple[str, ...] = get_args(MsMethod)
+LSQ_SOLVERS = ("lm", "dogleg", "gauss_newton")
 DEFAULT_FREE_RENDER = ("centres", "radii", "densities", "g", "albedo")
 # albedo is not in the photo default: with single scattering the image is linear in albedo x exposure
 # gain, so with an unknown exposure the albedo is not identified (J^T J reports it as 'inf')
 DEFAULT_FREE_PHOTO = ("centres", "radii", "densities", "g", "sun", "exposure", "white_balance")
 
+Weight = Annotated[float, Field(ge=0.0)]
+Count = Annotated[int, Field(ge=0)]
+MeanSigma = Annotated[list[float], Field(min_length=2, max_length=2)]
 
-def _meta(doc: str, **kw):
-    return dict(doc=doc, **kw)
 
-
-@dataclass
-class FitOptions:
+class FitOptions(Schema):
     """Every option of ``cloudfit fit`` (keys of an ``--options`` TOML file / ``--set``)."""
 
-    solver: str = field(default="adam", metadata=_meta(
-        "adam, lbfgs (torch); lm, dogleg, gauss_newton, bfgs (optimistix)", choices=SOLVERS))
-    final_solver: str = field(default="auto", metadata=_meta(
+    section: ClassVar[str] = "fit"
+    unknown_message: ClassVar[str] = "unknown fit option"
+
+    solver: Solver = key("adam", "adam, lbfgs (torch); lm, dogleg, gauss_newton, bfgs (optimistix)")
+    final_solver: Literal["auto", Solver] = key("auto", (
         "solver of the last (full-size) stage; 'auto': lm after adam's coarse stages when the loss is a sum of squares and model "
-        "is not full, else the same as solver", choices=("auto",) + SOLVERS))
-    free: list | str = field(default="auto", metadata=_meta(
+        "is not full, else the same as solver"))
+    free: str | list[str] = key("auto", (
         "free parameter groups, or 'auto' (renders: centres, radii, densities, g, albedo; photos: centres, radii, densities, g, "
         "sun, exposure, white_balance)"))
-    loss: dict = field(default_factory=lambda: {"l2": 1.0}, metadata=_meta(
-        "loss terms and weights: l2, log_l2, l1, log_l1, ssim, ms_ssim"))
-    loss_mask: str = field(default="all", metadata=_meta(
-        "pixels in the loss: all, cloud, dilated (cloud mask grown by 5 %)", choices=LOSS_MASKS))
-    log_eps: float = field(default=0.02, metadata=_meta("log losses use ln(x + log_eps * mean(target))", min=0.0))
-    levels: int = field(default=2, metadata=_meta(
-        "coarse pyramid levels before the full-size one (0 = no pyramid)", min=0, max=5))
-    iters: list = field(default_factory=lambda: [150, 200, 50], metadata=_meta(
-        "iterations per stage, coarse to fine (levels + 1 entries)"))
-    lr: float = field(default=0.05, metadata=_meta(
-        "Adam learning rate on the unconstrained variables", min=0.0, min_exclusive=True))
-    lr_decay: float = field(default=0.1, metadata=_meta(
-        "Adam: learning rate at a stage's end / at its start", min=0.0, max=1.0, min_exclusive=True))
-    lbfgs_history: int = field(default=20, metadata=_meta("L-BFGS memory", min=1))
-    rtol: float = field(default=1e-6, metadata=_meta("optimistix solvers' relative tolerance", min=0.0))
-    atol: float = field(default=1e-9, metadata=_meta("optimistix solvers' absolute tolerance", min=0.0))
-    grid_resolution: int | None = field(default=None, metadata=_meta(
-        "voxels along the longest axis at full size (default: the scene's density.resolution, 64 for photos)", min=8, max=512))
-    dtype: str = field(default="float32", metadata=_meta("render precision", choices=("float32", "float64")))
-    max_balls: int = field(default=24, metadata=_meta("most balls of the initial packing and of growth", min=1, max=512))
-    init_coverage: float = field(default=0.97, metadata=_meta(
-        "initial packing stops at this fraction of cloud pixels covered", min=0.0, max=1.0))
-    min_radius_px: float = field(default=1.5, metadata=_meta("smallest initial ball radius in pixels", min=0.0))
-    model: str = field(default="full", metadata=_meta(
+    loss: dict[str, Weight] = key({"l2": 1.0}, "loss terms and weights: l2, log_l2, l1, log_l1, ssim, ms_ssim")
+    loss_mask: Literal["all", "cloud", "dilated"] = key("all", (
+        "pixels in the loss: all, cloud, dilated (cloud mask grown by 5 %)"))
+    log_eps: float = key(0.02, "log losses use ln(x + log_eps * mean(target))", ge=0.0)
+    levels: int = key(2, "coarse pyramid levels before the full-size one (0 = no pyramid)", ge=0, le=5)
+    iters: list[Count] = key([150, 200, 50], "iterations per stage, coarse to fine (levels + 1 entries)")
+    lr: float = key(0.05, "Adam learning rate on the unconstrained variables", gt=0.0)
+    lr_decay: float = key(0.1, "Adam: learning rate at a stage's end / at its start", gt=0.0, le=1.0)
+    lbfgs_history: int = key(20, "L-BFGS memory", ge=1)
+    rtol: float = key(1e-6, "optimistix solvers' relative tolerance", ge=0.0)
+    atol: float = key(1e-9, "optimistix solvers' absolute tolerance", ge=0.0)
+    grid_resolution: int | None = key(None, (
+        "voxels along the longest axis at full size (default: the scene's density.resolution, 64 for photos)"), ge=8, le=512)
+    dtype: Literal["float32", "float64"] = key("float32", "render precision")
+    max_balls: int = key(24, "most balls of the initial packing and of growth", ge=1, le=512)
+    init_coverage: float = key(0.97, "initial packing stops at this fraction of cloud pixels covered", ge=0.0, le=1.0)
+    min_radius_px: float = key(1.5, "smallest initial ball radius in pixels", unit="px", ge=0.0)
+    model: Literal["full", "single", "scene"] = key("full", (
         "forward model of the fit: full = orders >= 2 by ms_method and sky light on the cloud from sky_elements elements (the "
         "default); single = single scattering only (fast preview, biased: the missing orders are absorbed into g); scene = the "
-        "render settings of the target's scene file (photos: as full)", choices=MODELS))
-    ms_method: str = field(default="diffusion", metadata=_meta(
+        "render settings of the target's scene file (photos: as full)"))
+    ms_method: MsMethod = key("diffusion", (
         "model = full: how orders >= 2 are computed (diffusion: fast; discrete_ordinates: converging, 5-10x the cost per "
-        "iteration, see docs/multiple-scattering.md)", choices=MS_METHODS))
-    final_ms_method: str = field(default="discrete_ordinates", metadata=_meta(
+        "iteration, see docs/multiple-scattering.md)"))
+    final_ms_method: Literal["same", MsMethod] = key("discrete_ordinates", (
         "model = full: orders >= 2 of the last (full-size) stage and of the uncertainties: discrete_ordinates (default; "
         "coarse-to-fine in angular resolution: the cheap diffusion for the coarse stages, the converging solve at full size; on "
         "the Mitsuba acceptance set it cut the mean bias from -0.4..-29 % to -0.3..-10 % and raised the 2-sigma coverage of tau "
-        "and g from 62 % to 75 %) or same (as ms_method)", choices=("same",) + MS_METHODS))
-    ordinates_n: int = field(default=2, metadata=_meta(
-        "discrete ordinates in a fit: angular resolution n (2 n^2 directions)", min=2, max=16))
-    sky_elements: int = field(default=6, metadata=_meta(
-        "model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky colour)",
-        choices=(0, 6, 14, 18, 26)))
-    priors: bool = field(default=True, metadata=_meta(
+        "and g from 62 % to 75 %) or same (as ms_method)"))
+    ordinates_n: int = key(2, "discrete ordinates in a fit: angular resolution n (2 n^2 directions)", ge=2, le=16)
+    sky_elements: Literal[0, 6, 14, 18, 26] = key(6, (
+        "model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky "
+        "colour)"))
+    priors: bool = key(True, (
         "physical priors on g, albedo and exposure (below) and the sun above the horizon; false = the image alone (a parameter "
         "it cannot determine is then reported as such)"))
-    prior_g: list = field(default_factory=lambda: [0.85, 0.05], metadata=_meta(
+    prior_g: MeanSigma = key([0.85, 0.05], (
         "[mean, sigma] of the Gaussian prior on g: water-droplet clouds in visible light have a Mie mean cosine of 0.84-0.87"))
-    prior_albedo: list = field(default_factory=lambda: [-3.5, 0.75], metadata=_meta(
-        "[mean, sigma] of the Gaussian prior on log10(1 - albedo): water clouds in visible light, "
-        "albedo 0.99-0.99999 at 2 sigma"))
-    model_error: float = field(default=0.0, metadata=_meta(
+    prior_albedo: MeanSigma = key([-3.5, 0.75], (
+        "[mean, sigma] of the Gaussian prior on log10(1 - albedo): water clouds in visible light, albedo 0.99-0.99999 at 2 "
+        "sigma"))
+    model_error: float = key(0.0, (
         "renders with priors: the forward model's relative brightness error; > 0 frees the render's gain as a nuisance with "
         "prior N(0, log2(1 + model_error)) stops, which absorbs the model's brightness error instead of g and the density "
-        "(measured on the Mitsuba acceptance set with 0.15: no better coverage than 0, so off by default)", min=0.0, max=1.0))
-    prior_exposure_sigma: float = field(default=2.0, metadata=_meta(
-        "photos: sigma (stops) of the prior on the exposure around its initial least-squares estimate (0 = none)", min=0.0))
-    sun_above_horizon: bool = field(default=True, metadata=_meta(
-        "with priors: a fitted sun stays 0.5-89.5 deg above the horizon"))
-    g_init: float | None = field(default=None, metadata=_meta(
-        "initial asymmetry g (default: the prior's mean with priors, else 0.7)", min=-0.98, max=0.98))
-    optics_in_coarse_stages: bool = field(default=False, metadata=_meta(
+        "(measured on the Mitsuba acceptance set with 0.15: no better coverage than 0, so off by default)"), ge=0.0, le=1.0)
+    prior_exposure_sigma: float = key(2.0, (
+        "photos: sigma of the prior on the exposure around its initial least-squares estimate (0 = none)"), unit="stops", ge=0.0)
+    sun_above_horizon: bool = key(True, "with priors: a fitted sun stays 0.5-89.5 deg above the horizon")
+    g_init: float | None = key(None, "initial asymmetry g (default: the prior's mean with priors, else 0.7)", ge=-0.98, le=0.98)
+    optics_in_coarse_stages: bool = key(False, (
         "fit g and albedo in the coarse stages too (default: held at their initial values until the full-size stage, where the "
         "image's noise is measured; in the coarse stages the shape misfit is model error that g absorbed: a Mitsuba target's g "
         "went from 0.84 to 0.73)"))
-    albedo_init: float = field(default=0.999, metadata=_meta("initial albedo", min=0.01, max=0.99999))
-    albedo_min: float = field(default=0.9, metadata=_meta(
+    albedo_init: float = key(0.999, "initial albedo", ge=0.01, le=0.99999)
+    albedo_min: float = key(0.9, (
         "lower bound of a fitted albedo (water clouds in visible light: 0.99-0.99999; with single scattering the albedo trades "
-        "off against g, and unbounded fits drifted to 0.7-0.8)", min=0.0, max=0.999))
-    depth_km: float | None = field(default=None, metadata=_meta(
-        "initial ball depth (default: camera to look_at; photos: photo_distance_km)", min=0.0, min_exclusive=True))
-    prune: bool = field(default=True, metadata=_meta("remove balls the image does not need"))
-    prune_tol: float = field(default=0.002, metadata=_meta(
-        "a ball is removed when removing it raises the loss by less than this fraction", min=0.0))
-    grow: bool = field(default=True, metadata=_meta("add balls where the cloud is under-covered"))
-    grow_max: int = field(default=4, metadata=_meta("most balls added per structure round", min=0))
-    grow_min_px: float = field(default=2.0, metadata=_meta(
-        "a new ball needs an under-covered disc of at least this radius (px)", min=0.5))
-    grow_residual: float = field(default=0.15, metadata=_meta(
-        "also grow where the local |luminance error| exceeds this x the median cloud luminance (0 = off)", min=0.0))
-    reg_weight: float = field(default=1e-9, metadata=_meta("ridge weight on the unconstrained vector's change", min=0.0))
-    checkpoint_every: int = field(default=10, metadata=_meta(
-        "checkpoint every this many iterations (0 = only at stage ends)", min=0))
-    time_limit_s: float = field(default=900.0, metadata=_meta(
-        "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)", min=0.0))
-    divergence_factor: float = field(default=1e3, metadata=_meta(
-        "'diverged' when the loss exceeds this times the stage's initial loss", min=1.0))
-    poor_fit_rmse: float = field(default=0.5, metadata=_meta(
-        "end with status 'poor_fit' when the cloud pixels' relative RMSE stays above this (0 = off)", min=0.0))
-    uncertainty: bool = field(default=True, metadata=_meta(
-        "compute uncertainties at the optimum (Laplace posterior with the residuals' block-correlated noise; "
-        "see docs/fitting.md)"))
-    uncertainty_params: str = field(default="global", metadata=_meta(
+        "off against g, and unbounded fits drifted to 0.7-0.8)"), ge=0.0, le=0.999)
+    depth_km: float | None = key(None, "initial ball depth (default: camera to look_at; photos: photo_distance_km)", unit="km",
+                                 gt=0.0)
+    prune: bool = key(True, "remove balls the image does not need")
+    prune_tol: float = key(0.002, "a ball is removed when removing it raises the loss by less than this fraction", ge=0.0)
+    grow: bool = key(True, "add balls where the cloud is under-covered")
+    grow_max: int = key(4, "most balls added per structure round", ge=0)
+    grow_min_px: float = key(2.0, "a new ball needs an under-covered disc of at least this radius", unit="px", ge=0.5)
+    grow_residual: float = key(0.15, (
+        "also grow where the local |luminance error| exceeds this x the median cloud luminance (0 = off)"), ge=0.0)
+    reg_weight: float = key(1e-9, "ridge weight on the unconstrained vector's change", ge=0.0)
+    checkpoint_every: int = key(10, "checkpoint every this many iterations (0 = only at stage ends)", ge=0)
+    time_limit_s: float = key(900.0, "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)",
+                              unit="s", ge=0.0)
+    divergence_factor: float = key(1e3, "'diverged' when the loss exceeds this times the stage's initial loss", ge=1.0)
+    poor_fit_rmse: float = key(0.5, (
+        "end with status 'poor_fit' when the cloud pixels' relative RMSE stays above this (0 = off)"), ge=0.0)
+    uncertainty: bool = key(True, (
+        "compute uncertainties at the optimum (Laplace posterior with the residuals' block-correlated noise; see "
+        "docs/fitting.md)"))
+    uncertainty_params: Literal["global", "all"] = key("global", (
         "global: over the scene-wide parameters (g, albedo, exposure, sun, ..., a common density scale and a common size scale "
-        "of the balls; the balls' shapes held): a few Jacobian columns; "
-        "all: over every free parameter (one Jacobian column each)", choices=("global", "all")))
-    noise_block_px: int = field(default=8, metadata=_meta(
-        "side (pixels, full size) of the residual blocks over which the fit's noise is taken as correlated", min=1, max=256))
-    photo_fov_deg: float = field(default=45.0, metadata=_meta(
-        "photos: vertical field of view of the default camera", min=1.0, max=170.0))
-    photo_pitch_deg: float = field(default=20.0, metadata=_meta("photos: camera pitch above the horizon", min=-89.0, max=89.0))
-    photo_distance_km: float = field(default=5.0, metadata=_meta("photos: distance to the cloud", min=0.0, min_exclusive=True))
-    photo_extinction: float = field(default=30.0, metadata=_meta(
-        "photos: extinction per unit density (km^-1)", min=0.0, min_exclusive=True))
-    max_size: int = field(default=128, metadata=_meta(
-        "photos are downsampled to at most this many pixels on the longer edge", min=8, max=4096))
-    seed: int = field(default=0, metadata=_meta("random seed"))
-
-    def __post_init__(self) -> None:
-        self.validate()
+        "of the balls; the balls' shapes held): a few Jacobian columns; all: over every free parameter (one Jacobian column "
+        "each)"))
+    noise_block_px: int = key(8, (
+        "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)
+    photo_fov_deg: float = key(45.0, "photos: vertical field of view of the default camera", unit="deg", ge=1.0, le=170.0)
+    photo_pitch_deg: float = key(20.0, "photos: camera pitch above the horizon", unit="deg", ge=-89.0, le=89.0)
+    photo_distance_km: float = key(5.0, "photos: distance to the cloud", unit="km", gt=0.0)
+    photo_extinction: float = key(30.0, "photos: extinction per unit density", unit="km^-1", gt=0.0)
+    max_size: int = key(128, "photos are downsampled to at most this many pixels on the longer edge", unit="px", ge=8,
+                        le=4096)
+    seed: int = key(0, "random seed")
 
     # -- validation ---------------------------------------------------------------------------
-    def validate(self, file: str | None = None) -> "FitOptions":
-        from cloudfit.fit.losses import LOSS_TERMS, LSQ_TERMS
+    @field_validator("free", mode="plain", json_schema_input_type=str | list[str])
+    @classmethod
+    def _free(cls, value: Any) -> str | list[str]:
         from cloudfit.fit.params import GROUPS
 
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            m = f.metadata
-            if v is None:
-                if f.default is not None or f.default_factory is not dataclasses.MISSING:
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}", expected="a value", got=None)
-                continue
-            if "choices" in m and v not in m["choices"]:
-                raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}",
-                                         expected="one of " + ", ".join(map(str, m["choices"])), got=v)
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                if not math.isfinite(v):
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}", expected="a finite number", got=v)
-                lo, hi = m.get("min"), m.get("max")
-                if lo is not None and (v < lo or (m.get("min_exclusive") and v == lo)):
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}",
-                                             expected=f"{'>' if m.get('min_exclusive') else '>='} {lo}", got=v)
-                if hi is not None and v > hi:
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{f.name}", expected=f"<= {hi}", got=v)
-        if self.free != "auto":
-            if not isinstance(self.free, (list, tuple)) or not self.free:
-                raise CloudfitInputError("invalid value", file=file, key="fit.free",
-                                         expected="'auto' or a non-empty list of " + ", ".join(GROUPS), got=self.free)
-            bad = [g for g in self.free if g not in GROUPS]
-            if bad:
-                raise CloudfitInputError("unknown parameter group", file=file, key="fit.free",
-                                         expected="any of " + ", ".join(GROUPS), got=bad)
-        if not isinstance(self.loss, dict) or not self.loss:
-            raise CloudfitInputError("invalid value", file=file, key="fit.loss", expected="a table of term = weight",
-                                     got=self.loss)
-        for k, w in self.loss.items():
-            if k not in LOSS_TERMS:
-                raise CloudfitInputError("unknown loss term", file=file, key=f"fit.loss.{k}",
-                                         expected="one of " + ", ".join(LOSS_TERMS), got=k)
-            if not isinstance(w, (int, float)) or isinstance(w, bool) or not w >= 0:
-                raise CloudfitInputError("invalid loss weight", file=file, key=f"fit.loss.{k}", expected="a number >= 0", got=w)
-        if (self.solver in ("lm", "dogleg", "gauss_newton") or self.final_solver in ("lm", "dogleg", "gauss_newton")) and \
+        if value == "auto":
+            return value
+        if not isinstance(value, (list, tuple)) or not value or not all(isinstance(g, str) for g in value):
+            raise fail("invalid value", expected="'auto' or a non-empty list of " + ", ".join(GROUPS), got=value)
+        bad = [g for g in value if g not in GROUPS]
+        if bad:
+            raise fail("unknown parameter group", expected="any of " + ", ".join(GROUPS), got=bad)
+        return list(value)
+
+    @field_validator("loss")
+    @classmethod
+    def _loss(cls, value: dict[str, float]) -> dict[str, float]:
+        from cloudfit.fit.losses import LOSS_TERMS
+
+        if not value:
+            raise fail("invalid value", expected="a table of term = weight", got=value)
+        for term in value:
+            if term not in LOSS_TERMS:
+                raise fail("unknown loss term", expected="one of " + ", ".join(LOSS_TERMS), got=term, key=term)
+        return value
+
+    @field_validator("prior_g", "prior_albedo")
+    @classmethod
+    def _mean_sigma(cls, value: list[float]) -> list[float]:
+        if not value[1] > 0:
+            raise fail("invalid value", expected="[mean, sigma] with sigma > 0", got=value)
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "FitOptions":
+        from cloudfit.fit.losses import LSQ_TERMS
+
+        if (self.solver in LSQ_SOLVERS or self.final_solver in LSQ_SOLVERS) and \
                 not all(k in LSQ_TERMS for k, w in self.loss.items() if w):
-            raise CloudfitInputError("least-squares solvers need a sum-of-squares loss", file=file, key="fit.loss",
-                                     expected="only l2 / log_l2 with solver " + str(self.final_solver or self.solver),
-                                     got=self.loss,
-                                     fix="use solver adam, lbfgs or bfgs for l1/ssim/ms_ssim")
-        for key in ("prior_g", "prior_albedo"):
-            v = getattr(self, key)
-            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                                                                         and math.isfinite(x) for x in v) and v[1] > 0):
-                raise CloudfitInputError("invalid value", file=file, key=f"fit.{key}",
-                                         expected="[mean, sigma] with sigma > 0", got=v)
+            raise fail("least-squares solvers need a sum-of-squares loss", key="loss",
+                       expected="only l2 / log_l2 with solver " + str(self.final_solver or self.solver), got=self.loss,
+                       fix="use solver adam, lbfgs or bfgs for l1/ssim/ms_ssim")
         if not -0.98 <= self.prior_g[0] <= 0.98:
-            raise CloudfitInputError("invalid value", file=file, key="fit.prior_g", expected="a mean in [-0.98, 0.98]",
-                                     got=self.prior_g)
+            raise fail("invalid value", key="prior_g", expected="a mean in [-0.98, 0.98]", got=self.prior_g)
         if not self.prior_albedo[0] < 0:
-            raise CloudfitInputError("invalid value", file=file, key="fit.prior_albedo",
-                                     expected="a mean of log10(1 - albedo) below 0", got=self.prior_albedo)
-        if not isinstance(self.iters, (list, tuple)) or len(self.iters) != self.levels + 1 or \
-                not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.iters):
-            raise CloudfitInputError("invalid value", file=file, key="fit.iters",
-                                     expected=f"a list of {self.levels + 1} non-negative integers (levels + 1)", got=self.iters)
+            raise fail("invalid value", key="prior_albedo", expected="a mean of log10(1 - albedo) below 0",
+                       got=self.prior_albedo)
+        if len(self.iters) != self.levels + 1:
+            raise fail("invalid value", key="iters", got=self.iters,
+                       expected=f"a list of {self.levels + 1} non-negative integers (levels + 1)")
+        return self
+
+    def validate(self, file: str | None = None) -> "FitOptions":  # type: ignore[override]
+        """Check every option again (e.g. after a list was changed in place); returns self."""
+        FitOptions.load(self.model_dump(), file=file)
         return self
 
     # -- construction -------------------------------------------------------------------------
     @staticmethod
     def from_dict(data: dict[str, Any], file: str | None = None, base: "FitOptions | None" = None) -> "FitOptions":
+        """Options from a table (optionally under ``fit``), on top of ``base``'s (default: the defaults)."""
         if "fit" in data and isinstance(data["fit"], dict) and len(data) == 1:
             data = data["fit"]
-        known = {f.name: f for f in dataclasses.fields(FitOptions)}
-        for k in data:
-            if k not in known:
-                raise CloudfitInputError("unknown fit option", file=file, key=f"fit.{k}",
-                                         fix="known options: " + ", ".join(sorted(known)))
-        values = dataclasses.asdict(base) if base is not None else {}
+        values = base.model_dump() if base is not None else {}
         values.update(data)
-        # type coercion: ints given as floats are rejected, floats given as ints accepted
-        for k, v in list(values.items()):
-            f = known[k]
-            if isinstance(f.default, float) or f.type in ("float", "float | None"):
-                if isinstance(v, int) and not isinstance(v, bool):
-                    values[k] = float(v)
-                elif v is not None and not isinstance(v, float):
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{k}", expected="a number", got=v)
-            elif f.type in ("int", "int | None"):
-                if v is not None and (not isinstance(v, int) or isinstance(v, bool)):
-                    raise CloudfitInputError("invalid value", file=file, key=f"fit.{k}", expected="an integer", got=v)
-            elif f.type == "bool" and not isinstance(v, bool):
-                raise CloudfitInputError("invalid value", file=file, key=f"fit.{k}", expected="true or false", got=v)
-            elif f.type == "str" and not isinstance(v, str):
-                raise CloudfitInputError("invalid value", file=file, key=f"fit.{k}", expected="a string", got=v)
-        opts = FitOptions.__new__(FitOptions)
-        for k, f in known.items():
-            if k in values:
-                setattr(opts, k, values[k])
-            else:
-                setattr(opts, k, f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
-        return opts.validate(file)
+        return FitOptions.load(values, file=file)
 
     @staticmethod
     def from_toml(path: str | Path, base: "FitOptions | None" = None) -> "FitOptions":
@@ -282,7 +238,7 @@ class FitOptions:
         return FitOptions.from_dict(data, base=self)
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        return self.model_dump(exclude_none=True)
 
     def stage_solver(self, last: bool) -> str:
         """The solver of a stage (``last``: the full-size one)."""
@@ -309,12 +265,3 @@ class FitOptions:
             # a render's exposure is known; with a model error its gain is a nuisance with that prior
             return DEFAULT_FREE_RENDER + (("exposure",) if (self.priors and self.model_error > 0) else ())
         return tuple(self.free)
-
-
-def options_markdown() -> str:
-    """Table of the options for docs/fitting.md."""
-    rows = ["| option | default | meaning |", "|---|---|---|"]
-    for f in dataclasses.fields(FitOptions):
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        rows.append(f"| `{f.name}` | `{default!r}` | {f.metadata.get('doc', '')} |")
-    return "\n".join(rows)
