@@ -5,6 +5,15 @@ theme:
   features: [navigation.sections, content.code.copy]
 plugins:
   - search
+  # the tutorial is a notebook (jupytext markdown, docs/tutorial.md) that every build executes in a
+  # fresh kernel, its outputs shown on the page; a failing cell fails the build. No cache: the cache
+  # key is the notebook's text only, so a cached page would hide a library change that breaks it.
+  - mkdocs-jupyter:
+      include: [tutorial.md]
+      execute: true
+      allow_errors: false
+      cache: false
+      include_source: true
   - mkdocstrings:
       handlers:
         python:
@@ -37,7 +46,7 @@ nav:
   - Fitting: fitting.md
   - Synthetic data: dataset.md
   - Performance: performance.md
-  - Tutorial (render, gradient, fit): tutorial.md
+  - Tutorial notebook (render, gradient, fit): tutorial.md
   - API reference: api.md
   - Data:
       - Order fractions: data/order_fractions.md
