@@ -27,12 +27,13 @@ def test_cli_help_is_complete():
 
 
 def test_cli_parser_builds_without_torch_and_fails_loudly():
-    """The parser (and so ``cloudfit --help``) loads neither torch nor jax; an ImportError while
+    """The parser (and so ``cloudfit --help``) loads neither torch nor jax (nor numpy or pydantic: it
+    takes 0.17 s instead of 0.7 s on the loaded test machine); an ImportError while
     building it is no longer swallowed (a fit parser without its arguments passed the old help check)."""
     code = (
         "import sys, cloudfit.cli\n"
         "p = cloudfit.cli.build_parser()\n"
-        "heavy = [k for k in ('torch', 'jax', 'optimistix') if k in sys.modules]\n"
+        "heavy = [k for k in ('torch', 'jax', 'optimistix', 'numpy', 'pydantic') if k in sys.modules]\n"
         "fit_help = p._subparsers._group_actions[0].choices['fit'].format_help()\n"
         "gen_help = p._subparsers._group_actions[0].choices['generate'].format_help()\n"
         "print(heavy, '--solver' in fit_help, '--set' in gen_help)\n"
@@ -57,3 +58,10 @@ def test_library_does_not_switch_the_matplotlib_backend(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "svg 0"
     assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_solver_names_are_the_options_solvers():
+    from cloudfit.fit.cli import CLI_SOLVERS
+    from cloudfit.fit.options import SOLVERS
+
+    assert CLI_SOLVERS == SOLVERS

@@ -5,11 +5,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from cloudfit.dataset.config import DEFAULT_CONFIG_TOML, load_config
-from cloudfit.dataset.generation import generate
-from cloudfit.dataset.runners import DatasetError, default_workers
-from cloudfit.dataset.store import verify
+from cloudfit.dataset.workers import default_workers
 from cloudfit.errors import CloudfitInputError
+
+# the dataset machinery (numpy, pydantic, torch through the sample renderer) is imported by the
+# command, not by the parser: `cloudfit --help` stays fast
 
 
 def add_generate_arguments(p) -> None:
@@ -34,6 +34,11 @@ def add_generate_arguments(p) -> None:
 
 
 def generate_command(args) -> int:
+    from cloudfit.dataset.config import DEFAULT_CONFIG_TOML, load_config
+    from cloudfit.dataset.generation import generate
+    from cloudfit.dataset.runners import DatasetError
+    from cloudfit.dataset.store import verify
+
     if args.print_config:
         if args.config or args.set:
             print(tomllib_dumps(load_config(args.config, sets=args.set).to_dict()), end="")

@@ -15,6 +15,7 @@ from typing import Any, Iterator
 from cloudfit.dataset.config import DatasetConfig
 from cloudfit.dataset.sample import SampleFiles, render_sample_files
 from cloudfit.dataset.sampling import sample_id
+from cloudfit.dataset.workers import default_workers as default_workers  # re-exported
 from cloudfit.errors import CloudfitInputError
 
 
@@ -222,8 +223,3 @@ def make_runner(workers: int, ray_address: str | None, n_todo: int) -> Runner:
     return ProcessPoolRunner(min(workers, n_todo))
 
 
-def default_workers() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover
-        return max(1, os.cpu_count() or 1)

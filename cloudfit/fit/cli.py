@@ -17,9 +17,12 @@ from cloudfit.errors import CloudfitInputError
 _log = logging.getLogger(__name__)
 
 
-def add_fit_arguments(p: argparse.ArgumentParser) -> None:
-    from cloudfit.fit.options import SOLVERS
+# the solvers' names, here so that the parser (`cloudfit --help`) need not import the options' schema
+# (pydantic); tests/test_packaging.py checks that they are cloudfit.fit.options.SOLVERS
+CLI_SOLVERS = ("adam", "lbfgs", "lm", "dogleg", "gauss_newton", "bfgs")
 
+
+def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", nargs="*", help="target image: .exr / .png render (with --scene) or a .jpg/.png photo; "
                                              "several: views of one cloud, the i-th seen by the scene's i-th "
                                              "[[camera]]; omitted: fit the built-in synthetic target")
@@ -28,7 +31,7 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", help="mask image overriding the automatic one: white = cloud, black = sky, grey = ignore")
     p.add_argument("--kind", choices=["auto", "render", "photo"], default="auto",
                    help="render (known camera and sun; needs --scene) or photo (default: render if --scene is given)")
-    p.add_argument("--solver", choices=SOLVERS, help="one solver for every stage: adam, lbfgs, lm, dogleg, gauss_newton, bfgs "
+    p.add_argument("--solver", choices=CLI_SOLVERS, help="one solver for every stage: adam, lbfgs, lm, dogleg, gauss_newton, bfgs "
                                                    "(default: adam on the coarse stages, then lm at full size)")
     p.add_argument("--free", help="comma-separated free groups, e.g. centres,radii,densities,g,albedo")
     p.add_argument("--loss", help="loss terms, e.g. 'l2' or 'l2=1,ssim=0.1'")
