@@ -82,14 +82,11 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
         r = render(grid, med, sun(), sky, cam, RenderSettings(multiple_scattering=m, ms_downsample=ms_downsample, **kw))
         return {k: float(x[1, 1].mean()) for k, x in r.components.items() if k.startswith("sun_")}, r.info
 
-    a, ia = go("auto")
-    out = dict(single=a["sun_single"], o2=a.get("sun_order2", 0.0), o3=a.get("sun_order3", 0.0),
-               chosen=ia.get("chosen"), share_beyond=ia.get("estimated_share_beyond_3rd_order"))
-    if "sun_beyond_3rd" in a:
-        out["beyond"] = a["sun_beyond_3rd"]
-    else:
-        hy, _ = go("reference_pattern+diffusion")
-        out["beyond"] = hy.get("sun_beyond_3rd", 0.0)
+    hy, _ = go("reference_pattern+diffusion")
+    au, ia = go("auto")
+    out = dict(single=hy["sun_single"], o2=hy.get("sun_order2", 0.0), o3=hy.get("sun_order3", 0.0),
+               beyond=hy.get("sun_beyond_3rd", 0.0), chosen=ia.get("chosen"),
+               estimated_error=ia["auto"]["estimated_error"].get(ia.get("chosen"), float("nan")))
     d, _ = go("diffusion")
     out["diff"] = d["sun_diffusion"]
     s1, o2, o3, b = out["single"], out["o2"], out["o3"], out["beyond"]
@@ -97,8 +94,7 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
     out["reference_pattern"] = s1 + o2 + o3
     out["diffusion"] = s1 + out["diff"]
     out["reference_pattern+diffusion"] = s1 + o2 + o3 + b
-    out["auto"] = (out["reference_pattern+diffusion"] if out["chosen"] == "reference_pattern+diffusion"
-                   else out["reference_pattern"])
+    out["auto"] = sum(au.values())  # every sun component of what auto chose (render.tolerance 0.05)
     return out
 
 
@@ -133,7 +129,7 @@ def run():
                        mc_o2_err=float(pe[2, i]), mc_o3_err=float(pe[3, i]),
                        f2=float(po[2, i]) / tot, f3=float(po[3, i]) / tot,
                        ren_single=r["single"], ren_o2=r["o2"], ren_o3=r["o3"], ren_beyond=r["beyond"],
-                       ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_share_beyond=r["share_beyond"])
+                       ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_estimated_error=r["estimated_error"])
             for m in METHODS:
                 row[f"err_{m}"] = (r[m] - tot) / tot
             row["err_o1"] = (r["single"] - float(po[1, i])) / float(po[1, i])
@@ -160,7 +156,7 @@ def rerender():
         cache[key] = r
         tot = float(row["mc_total"])
         row.update(ren_single=r["single"], ren_o2=r["o2"], ren_o3=r["o3"], ren_beyond=r["beyond"],
-                   ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_share_beyond=r["share_beyond"])
+                   ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_estimated_error=r["estimated_error"])
         for m in METHODS:
             row[f"err_{m}"] = (r[m] - tot) / tot
         for o, k in ((1, "single"), (2, "o2"), (3, "o3")):
@@ -200,7 +196,7 @@ def tables():
                 for v in views:
                     c = f"{100 * float(d[v][f'err_{m}']):+.0f}"
                     if m == "auto":
-                        c += " " + ("D" if d[v]["auto_chose"] == "reference_pattern+diffusion" else "P")
+                        c += " " + str(d[v]["auto_chose"]).replace("discrete_ordinates ", "")
                     cells.append(c)
                 print(f"| {key} | " + " | ".join(cells) + " |")
     print("\nper order (pattern o2, o3 errors %, MC fractions f2, f3 %):\n")

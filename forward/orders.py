@@ -5,10 +5,9 @@ Methods:
 * ``diffusion``: all orders >= 2 from the diffusion solve (``forward.diffusion``).
 * ``reference_pattern+diffusion``: the pattern's 2nd + 3rd order plus the diffusion's estimate of
   what lies beyond them, max(J_diffusion - (J2 + J3), 0) per ray-march sample.
-* ``auto``: builds the pattern, estimates the energy left beyond 3rd order from the ratio of the
-  cloud's 3rd to 2nd order (a geometric tail q^4/(1-q) of the order series with q = E3/E2, relative
-  to E1 + E2 + E3 + tail) and adds the diffusion when that share exceeds 5 % or when the cloud is
-  optically thick on its own scale (mean extinction x cube root of its volume > 5); it reports which.
+* ``discrete_ordinates``: the delta-M discrete-ordinates solve (``forward.ordinates``).
+* ``auto`` is resolved by ``forward.render.render`` before it gets here: the cheapest of these whose
+  error, estimated on a preview, meets ``render.tolerance`` (``forward.auto``).
 
 Everything is computed on a grid ``ms_downsample`` times coarser than the density grid (multiple
 scattering is smooth) and interpolated back trilinearly to the voxel centres.
@@ -32,7 +31,7 @@ import torch.nn.functional as F
 
 from forward.diffusion import diffusion_source, evaluate_directional
 from forward.grid import GridSpec, Shape3, Vec3, sample_grid
-from forward.phase import mean_cosine, phase_function
+from forward.phase import mean_cosine
 from forward.reference_pattern import apply_reference_pattern, build_reference_pattern
 
 
@@ -74,6 +73,14 @@ def upsample(coarse: torch.Tensor, coarse_spec: GridSpec, spec: GridSpec) -> tor
     return out if coarse.dim() == 3 else out.movedim(-1, 0)
 
 
+def ordinates_dtype(dtype: torch.dtype, tol: float) -> torch.dtype:
+    """Precision of the discrete-ordinates solve: the render's own (float32 sweeps are 2.3x faster
+    than float64 on the cumulus, and agree with them to 5e-4 at the default GMRES tolerance 1e-3),
+    but float64 for float64 renders and for tolerances below 1e-5 (float32 GMRES stalls near its
+    rounding; the fit's uncertainties ask for 1e-7)."""
+    return torch.float64 if dtype == torch.float64 or tol < 1e-5 else dtype
+
+
 def _float(x) -> float:
     return float(torch.as_tensor(x).detach())
 
@@ -86,7 +93,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
     method = settings.multiple_scattering
     from forward.render import MULTIPLE_SCATTERING_METHODS
 
-    known = tuple(m for m in MULTIPLE_SCATTERING_METHODS if m != "none")
+    known = tuple(m for m in MULTIPLE_SCATTERING_METHODS if m not in ("none", "auto"))  # render() resolves auto
     if method not in known:
         raise ValueError(f"render.multiple_scattering must be one of {known} here, got {method!r}")
     info: dict[str, object] = {"multiple_scattering": method}
@@ -104,7 +111,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
     mean_ext = float(f"{mean_ext:.3g}")
     parts: dict[str, torch.Tensor] = {}
     j2 = j3 = None
-    if method in ("reference_pattern", "reference_pattern+diffusion", "auto"):
+    if method in ("reference_pattern", "reference_pattern+diffusion"):
         pattern = build_reference_pattern(mean_ext, cspec.spacing, sun_direction, view, medium.albedo, medium.g,
                                           medium.phase_model, medium.rayleigh_fraction, size=settings.pattern_size,
                                           ratio=settings.pattern_ratio, max_order=min(settings.max_order, 3))
@@ -115,31 +122,11 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         if pattern.weight3.numel():
             parts["sun_order3"] = j3[None]
     use_diffusion = method in ("diffusion", "reference_pattern+diffusion")
-    if method == "auto":
-        assert j2 is not None and j3 is not None  # the pattern ran above
-        # energy of each order in the view direction over the whole cloud
-        p1 = phase_function((sun_direction * view).sum(), medium.g, medium.phase_model, medium.rayleigh_fraction)
-        e1 = _float((sigma_c * torch.as_tensor(medium.albedo) * p1 * trans_c).sum())
-        e2, e3 = _float((sigma_c * j2).sum()), _float((sigma_c * j3).sum())
-        q = min(e3 / e2, 0.98) if e2 > 0 else 0.0
-        tail = e3 * q / (1 - q)
-        share = tail / max(e1 + e2 + e3 + tail, 1e-30)
-        info["estimated_share_beyond_3rd_order"] = share
-        # the order series seen in one view direction can look short where it is not (forward
-        # transmission through a thick cloud: E3/E2 small, the light almost all of high order), so
-        # also ask for the diffusion when the cloud is optically thick on its own scale: mean
-        # extinction x the cube root of the cloud's volume
-        n_cloud = int(cloud.sum())
-        size_km = (n_cloud * float(torch.tensor(cspec.spacing).prod())) ** (1.0 / 3.0)
-        optical_size = mean_ext * size_km
-        info["estimated_optical_size"] = optical_size
-        use_diffusion = share > 0.05 or optical_size > 5.0
-        info["chosen"] = "reference_pattern+diffusion" if use_diffusion else "reference_pattern"
     if method == "discrete_ordinates":
         from forward.ordinates import delta_m_scaling, ordinates_source
 
         n = settings.ordinates_n
-        dt = torch.float64
+        dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
         factor = delta_m_scaling(medium, medium.albedo, n).factor.to(tau_sun.dtype)
         scaled_t = downsample_seen_by_scatterers(torch.exp(-factor * tau_sun.clamp_min(0.0)), extinction, spec,
                                                  settings.ms_downsample)
@@ -215,7 +202,7 @@ def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> t
     from forward.ordinates import ordinates_source
     from forward.sky_light import as_radiance_function
 
-    dt = torch.float64
+    dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
     sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)
     radiance = as_radiance_function(sky)
 

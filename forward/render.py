@@ -25,6 +25,7 @@ from forward.lights import ConstantSky, Medium, Sun, constant_sky_radiance
 from forward.phase import phase_function
 from forward.raymarch import composite, ray_box_interval, ray_samples
 from forward.transmittance import optical_depth_towards
+from forward.types import Image, ImageMap, PerRay
 
 FIRST_ORDER_METHODS = ("exact", "midpoint")
 MULTIPLE_SCATTERING_METHODS = ("none", "reference_pattern", "reference_pattern+diffusion", "diffusion",
@@ -51,6 +52,9 @@ class RenderSettings:
     ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates" (experimental,
         forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
         GMRES tolerance; with sky_elements > 0 the sky goes through the same solve.
+    tolerance: multiple_scattering = "auto": the target relative RMSE per cloud pixel; auto picks
+        the cheapest method and angular resolution whose error, estimated on a preview, meets it
+        (forward/auto.py; the result's info["auto"] says what it chose and why).
     """
 
     step_voxels: float = 0.5
@@ -68,6 +72,7 @@ class RenderSettings:
     sun_near_voxels: float = 8.0
     ordinates_n: int = 4
     ordinates_tol: float = 1e-3
+    tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         if not self.step_voxels > 0:
@@ -85,6 +90,8 @@ class RenderSettings:
             raise ValueError(f"render.ordinates_n must be in 2..16, got {self.ordinates_n}")
         if not 0.0 < self.ordinates_tol < 1.0:
             raise ValueError(f"render.ordinates_tol must be in (0, 1), got {self.ordinates_tol}")
+        if not 0.0 < self.tolerance < 1.0:
+            raise ValueError(f"render.tolerance must be in (0, 1), got {self.tolerance}")
         if self.sky_view_grid < 1:
             raise ValueError(f"render.sky_view_grid must be >= 1, got {self.sky_view_grid}")
 
@@ -96,15 +103,15 @@ class RenderResult:
     empty), ``components`` per light path ((H, W, 3) each), ``timings`` seconds per stage and
     ``info`` (e.g. what the multiple-scattering method chose)."""
 
-    radiance: torch.Tensor
-    transmittance: torch.Tensor
-    depth: torch.Tensor
-    components: dict[str, torch.Tensor] = field(default_factory=dict)
+    radiance: Image
+    transmittance: ImageMap
+    depth: ImageMap
+    components: dict[str, Image] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, object] = field(default_factory=dict)
 
     @property
-    def alpha(self) -> torch.Tensor:
+    def alpha(self) -> ImageMap:
         return 1.0 - self.transmittance
 
     def numpy(self):
@@ -198,7 +205,7 @@ def render(
     sky,
     camera: PinholeCamera,
     settings: RenderSettings | None = None,
-    ray_hull: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ray_hull: tuple[PerRay, PerRay] | None = None,
 ) -> RenderResult:
     """Render the cloud seen by ``camera``.
 
@@ -215,6 +222,16 @@ def render(
     """
     settings = settings or RenderSettings()
     settings.__post_init__()  # re-validate: fields may have been changed after construction
+    if settings.multiple_scattering == "auto":
+        from forward.auto import choose_settings
+
+        resolved, report, result = choose_settings(density, medium, sun, sky, camera, settings, ray_hull)
+        if result is None:  # rendered on a smaller preview, or a gradient is wanted: render it now
+            result = render(density, medium, sun, sky, camera, resolved, ray_hull)
+        result.info["auto"] = report
+        result.info["chosen"] = report["chosen"]
+        result.timings = {"auto_choice": report["seconds"], **result.timings}
+        return result
     _check_render_memory(density, settings)
     timings: dict[str, float] = {}
     info: dict[str, object] = {}

@@ -161,26 +161,6 @@ def test_slab_order_errors_match_measured(case):
 
 
 # ---------------------------------------------------------------------------------------------------
-# (c) auto
-# ---------------------------------------------------------------------------------------------------
-
-
-# tau 0.1: the order series dies fast, pattern alone; tau 30: diffusion needed. (At tau 0.5 orders >= 4
-# already carry 12-20 % of reflected light by the MC, docs/data/order_fractions.csv, so auto's choice
-# of the diffusion there is right and not tested as "thin".)
-@pytest.mark.parametrize("tau,expected", [(0.1, "reference_pattern"), (30.0, "reference_pattern+diffusion")])
-def test_auto_chooses_by_thickness(tau, expected):
-    grid = slab_grid(nz=8, half=1.0)
-    med = Medium(tau, 0.99, 0.85, "henyey_greenstein", 0.0)
-    out = render(grid, med, _SUN, ConstantSky(torch.zeros(3)), _camera(0.866, math.pi),
-                 RenderSettings(multiple_scattering="auto", ms_downsample=1, pattern_size=7))
-    assert out.info["chosen"] == expected, out.info
-    share = out.info["estimated_share_beyond_3rd_order"]
-    assert (share > 0.05) == (expected == "reference_pattern+diffusion")
-    assert ("sun_beyond_3rd" in out.components) == (expected == "reference_pattern+diffusion")
-
-
-# ---------------------------------------------------------------------------------------------------
 # (d) stochastic n1 selection
 # ---------------------------------------------------------------------------------------------------
 
