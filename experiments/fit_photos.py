@@ -30,7 +30,8 @@ from cloudfit.fit.report import side_by_side  # noqa: E402
 
 DEFAULT_PHOTOS = ROOT.parent / "shared" / "photos"
 FIELDS = ["photo", "size", "cloud_fraction", "status", "balls", "cloud_rel_rmse", "image_rel_rmse", "ssim", "cloud_ssim",
-          "g", "g_sigma", "albedo", "exposure_stops", "sun_elevation_deg", "sun_azimuth_deg", "time_s", "message"]
+          "g", "g_sigma", "albedo", "optical_thickness", "optical_thickness_sigma", "exposure_stops", "sun_elevation_deg",
+          "sun_azimuth_deg", "time_s", "message"]
 
 
 def main(argv=None) -> int:
@@ -62,6 +63,8 @@ def main(argv=None) -> int:
                    image_rel_rmse=m.get("image_rel_rmse"), ssim=m.get("ssim"), cloud_ssim=m.get("cloud_ssim"),
                    g=float(s.g) if s is not None else None, g_sigma=res.uncertainty.get("g", {}).get("sigma"),
                    albedo=float(s.albedo) if s is not None else None,
+                   optical_thickness=res.uncertainty.get("optical_thickness", {}).get("value"),
+                   optical_thickness_sigma=res.uncertainty.get("optical_thickness", {}).get("sigma"),
                    exposure_stops=float(s.exposure_stops) if s is not None else None,
                    sun_elevation_deg=float(s.sun_elevation_deg) if s is not None else None,
                    sun_azimuth_deg=float(s.sun_azimuth_deg) if s is not None else None, time_s=dt,

@@ -291,3 +291,26 @@ def test_fit_removes_temporary_checkpoints_of_a_killed_fit(tmp_path):
     stale.write_bytes(b"partial")
     fit(tiny_target(), quick(iters=[2, 2]), outdir=run, progress=False)
     assert not stale.exists()
+
+
+def test_photo_sky_light_on_the_cloud_is_not_scaled_by_the_exposure():
+    # a photo's sky (the light that the cloud scatters from it too) is already in the image's units:
+    # the exposure and white balance scale only the sun's light; the sky part stays as rendered
+    # (the bug this guards: the sky's light was multiplied by 2^exposure a second time, and the fits
+    # went translucent, docs/fitting.md "Photos")
+    from cloudfit.fit.driver import build_model, initial_state
+    from cloudfit.fit.params import sky_light_part
+
+    target = load_target(PHOTOS / "ccsn_Cu-N091.jpg", max_size=32, kind="photo")
+    opts = FitOptions(max_balls=3)
+    model, base, _ = build_model(target, opts)
+    state, _, _ = initial_state(target, model, base, opts)
+    assert model.background == "image" and model.settings.sky_elements > 0
+    img0, _, out0 = model.render(state, target.width, target.height)
+    brighter = state.__class__(**{**state.__dict__, "exposure_stops": state.exposure_stops + 1.0})
+    img1, _, out1 = model.render(brighter, target.width, target.height)
+    sky = sky_light_part(out0)
+    sun = out0.radiance - out0.components["background"] - sky
+    assert float(sky.abs().max()) > 0.01 * float(sun.abs().max())  # the sky part is there to be tested
+    gain0 = 2.0 ** float(state.exposure_stops) * state.wb_gains()
+    torch.testing.assert_close((img1 - img0).double(), (gain0 * sun).double(), rtol=1e-4, atol=1e-6)

@@ -161,9 +161,12 @@ def _exposure_init(state, model, target, levels_data, free):
             return state
         m = (data.cloud & (data.weight > 0))[..., None].to(img.dtype)
         if model.background == "image":
-            cloud = (out.radiance - out.components["background"])
+            from cloudfit.fit.params import sky_light_part
+
+            sky = sky_light_part(out)  # in the image's units already: not scaled by the gain
+            cloud = (out.radiance - out.components["background"]) - sky
             bg = model._background(data.level, data.height, data.width, None)
-            rhs = data.image.to(img.dtype) - out.transmittance[..., None] * bg
+            rhs = data.image.to(img.dtype) - out.transmittance[..., None] * bg - sky
         else:
             cloud = out.radiance
             rhs = data.image.to(img.dtype)

@@ -287,7 +287,8 @@ class SceneModel:
     """The fixed part of the scene and how a ``CloudState`` is rendered.
 
     ``background``: "scene" renders the scene's sky behind the cloud; "image" composites the cloud
-    over a fixed background image (a photo's own sky): fit = gain * (cloud light) + T * background.
+    over a fixed background image (a photo's own sky): fit = gain * (sun light) + (sky light) + T * background,
+    the sky light on the cloud from the photo's sky radiance, which is already in the image's units.
     ``gain`` = 2^exposure x white balance multiplies the cloud light (and the sky in "scene" mode).
     ``resolution``: voxels along the longest axis of the metaball grid (from the scene file).
     """
@@ -348,8 +349,12 @@ class SceneModel:
         out = render(grid, medium, self.sun_for(s), self.sky_for(s), camera, self.settings, hull)
         gain = torch.pow(torch.tensor(2.0, dtype=self.dtype), s.exposure_stops) * s.wb_gains().to(self.dtype)
         if self.background == "image":
+            # the sky that lights the cloud is the photo's own sky, already in the image's units (the
+            # camera's exposure and white balance are in it): its light on the cloud is not multiplied
+            # by the gain again; only the sun's (irradiance 1 in model units) is
             cloud = out.radiance - out.components["background"]
-            img = gain * cloud + out.transmittance[..., None] * self._background(level, height, width, None)
+            sky = sky_light_part(out)
+            img = gain * (cloud - sky) + sky + out.transmittance[..., None] * self._background(level, height, width, None)
         else:
             img = gain * out.radiance
         return img, out.alpha, out
@@ -362,6 +367,12 @@ class SceneModel:
                                    align_corners=False)[0].permute(1, 2, 0)
             return bg
         return fallback
+
+
+def sky_light_part(out) -> torch.Tensor:
+    """The sky's light on the cloud in a render: every ``sky*`` component (the background excluded)."""
+    parts = [v for k, v in out.components.items() if k.startswith("sky")]
+    return sum(parts) if parts else out.radiance.new_zeros(out.radiance.shape)
 
 
 def state_from_scene(scene, balls=None, dtype=torch.float64) -> CloudState:
