@@ -293,6 +293,27 @@ def test_fit_removes_temporary_checkpoints_of_a_killed_fit(tmp_path):
     assert not stale.exists()
 
 
+def test_final_ms_method_auto_is_chosen_once_and_kept_on_resume(tmp_path):
+    # model = full with final_ms_method = auto: forward/auto.py chooses the last stage's method once,
+    # the report says what and why, and a fit killed in the last stage resumes with the same choice
+    # to the same end
+    target = tiny_target(4, n=3, size=20, res=16)
+    opts = quick(model="full", final_ms_method="auto", tolerance=0.2, iters=[4, 6], checkpoint_every=2)
+    ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
+    choice = ref.info["final_ms_choice"]
+    from forward.auto import candidates
+
+    assert choice["chosen"] in [c[0] for c in candidates()]
+    assert choice["met"] == (choice["estimated_error"][choice["chosen"]] <= 0.2)
+    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=8)
+    assert len(killed.history) < len(ref.history)
+    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
+    same = lambda c: {k: v for k, v in c.items() if k != "seconds"}  # noqa: E731 (the killed run chose on its own)
+    assert same(resumed.info["final_ms_choice"]) == same(choice)
+    assert same(killed.info["final_ms_choice"]) == same(choice)
+    assert resumed.loss == pytest.approx(ref.loss, rel=1e-6)
+
+
 def test_photo_sky_light_on_the_cloud_is_not_scaled_by_the_exposure():
     # a photo's sky (the light that the cloud scatters from it too) is already in the image's units:
     # the exposure and white balance scale only the sun's light; the sky part stays as rendered

@@ -89,6 +89,30 @@ def test_priors_follow_the_options():
         FitOptions(prior_g=[0.85, 0.0])
 
 
+def test_photo_optical_thickness_prior():
+    from cloudfit.fit.params import ball_kernel_chord
+    from cloudfit.fit.priors import log10_ball_optical_thickness
+
+    d = torch.tensor([2.0, 0.5], dtype=torch.float64, requires_grad=True)
+    r = torch.tensor([0.3, 0.6], dtype=torch.float64)
+    st = CloudState(torch.zeros(2, 3, dtype=torch.float64), r, d, torch.tensor(0.85), torch.tensor(0.999),
+                    torch.tensor(30.0), torch.tensor(30.0), torch.tensor(0.0), torch.tensor(1.5), torch.zeros(2),
+                    torch.tensor(1.0))
+    # the radius^2-weighted mean of log10(extinction x density x radius x chord) through each centre
+    taus = [30.0 * 2.0 * 0.3 * ball_kernel_chord(), 30.0 * 0.5 * 0.6 * ball_kernel_chord()]
+    expected = (0.09 * math.log10(taus[0]) + 0.36 * math.log10(taus[1])) / 0.45
+    assert float(log10_ball_optical_thickness(st).detach()) == pytest.approx(expected, rel=1e-12)
+    torch.autograd.gradcheck(lambda dd: log10_ball_optical_thickness(
+        CloudState(**{**st.__dict__, "densities": dd})), (d,))
+    free = ("centres", "radii", "densities", "g", "exposure")
+    assert "log10_ball_optical_thickness" in [p.quantity for p in build_priors(FitOptions(), free, st, "photo")]
+    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(FitOptions(), free, st, "render")]
+    off = FitOptions(prior_photo_optical_thickness=[1.3, 0.0])
+    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(off, free, st, "photo")]
+    with pytest.raises(Exception, match="prior_photo_optical_thickness"):
+        FitOptions(prior_photo_optical_thickness=[1.3, -1.0])
+
+
 def _tiny():
     return render_scene_target(random_cloud_scene(2, n_balls=2, size=24, resolution=16), name="tiny2")
 

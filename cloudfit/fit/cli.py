@@ -31,8 +31,8 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask", help="mask image overriding the automatic one: white = cloud, black = sky, grey = ignore")
     p.add_argument("--kind", choices=["auto", "render", "photo"], default="auto",
                    help="render (known camera and sun; needs --scene) or photo (default: render if --scene is given)")
-    p.add_argument("--solver", choices=CLI_SOLVERS, help="one solver for every stage: adam, lbfgs, lm, dogleg, gauss_newton, bfgs "
-                                                   "(default: adam on the coarse stages, then lm at full size)")
+    p.add_argument("--solver", choices=CLI_SOLVERS, help="one solver for every stage: adam, lbfgs, lm, dogleg, gauss_newton, "
+                                                         "bfgs (default: adam on the coarse stages, then lm at full size)")
     p.add_argument("--free", help="comma-separated free groups, e.g. centres,radii,densities,g,albedo")
     p.add_argument("--loss", help="loss terms, e.g. 'l2' or 'l2=1,ssim=0.1'")
     p.add_argument("--iters", help="iterations per stage, coarse to fine, e.g. 40,40,120")

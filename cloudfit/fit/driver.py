@@ -57,10 +57,31 @@ def fit_render_settings(settings, options: FitOptions, sky):
 
 
 def final_render_settings(settings, options: FitOptions):
-    """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full)."""
+    """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full);
+    "auto" is resolved later, once, by ``pinned_auto_settings``."""
     if options.model != "full" or options.final_ms_method == "same":
         return settings
-    return dataclasses.replace(settings, multiple_scattering=options.final_ms_method)
+    return dataclasses.replace(settings, multiple_scattering=options.final_ms_method, tolerance=options.tolerance)
+
+
+def pinned_auto_settings(settings, model, state, width: int, height: int, resolution: int, info: dict):
+    """``final_ms_method = "auto"``: the method ``forward.auto`` chooses for this state (the first
+    view, full size), chosen once and kept in ``info["final_ms_choice"]`` so that every later render,
+    the uncertainties and a resumed fit use the same one. Other settings are returned unchanged."""
+    if settings.multiple_scattering != "auto":
+        return settings
+    choice = info.get("final_ms_choice")
+    if choice is None:
+        model.settings = settings
+        with torch.no_grad():
+            _, _, out = model.render(state, width, height, 0, resolution)
+        if out is None:  # no balls: nothing to scatter
+            choice = dict(method="none", ordinates_n=settings.ordinates_n, chosen="none", why="no cloud")
+        else:
+            report = out.info["auto"]
+            choice = {k: report[k] for k in ("method", "ordinates_n", "chosen", "met", "why", "estimated_error", "seconds")}
+        info["final_ms_choice"] = choice
+    return dataclasses.replace(settings, multiple_scattering=choice["method"], ordinates_n=int(choice["ordinates_n"]))
 
 
 def build_model(target: Target, options: FitOptions):
@@ -469,6 +490,9 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
 
     try:
         for stage in range(start_stage, n_stages):
+            if stage == n_stages - 1:
+                final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res,
+                                                      info)
             set_settings(final_settings if stage == n_stages - 1 else coarse_settings)
             level = stage_level(stage)
             n_iters = options.iters[stage]
@@ -579,6 +603,7 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         message = status.message
 
     # final evaluation at full size and full grid
+    final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res, info)
     set_settings(final_settings)
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj = last_objective[0]

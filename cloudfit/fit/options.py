@@ -73,7 +73,11 @@ class FitOptions(Schema):
         "model = full: orders >= 2 of the last (full-size) stage and of the uncertainties: discrete_ordinates (default; "
         "coarse-to-fine in angular resolution: the cheap diffusion for the coarse stages, the converging solve at full size; on "
         "the Mitsuba acceptance set it cut the mean bias from -0.4..-29 % to -0.3..-10 % and raised the 2-sigma coverage of tau "
-        "and g from 62 % to 75 %) or same (as ms_method)"))
+        "and g from 62 % to 75 %), auto (chosen once, at the start of the last stage, by forward/auto.py for the tolerance "
+        "below; the choice is in the report's info.final_ms_choice) or same (as ms_method)"))
+    tolerance: float = key(0.05, (
+        "final_ms_method = auto: the relative RMSE per cloud pixel that the last stage's method must meet by its own estimate"),
+        gt=0.0, lt=1.0)
     ordinates_n: int = key(2, "discrete ordinates in a fit: angular resolution n (2 n^2 directions)", ge=2, le=16)
     sky_elements: Literal[0, 6, 14, 18, 26] = key(6, (
         "model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky "
@@ -90,6 +94,11 @@ class FitOptions(Schema):
         "renders with priors: the forward model's relative brightness error; > 0 frees the render's gain as a nuisance with "
         "prior N(0, log2(1 + model_error)) stops, which absorbs the model's brightness error instead of g and the density "
         "(measured on the Mitsuba acceptance set with 0.15: no better coverage than 0, so off by default)"), ge=0.0, le=1.0)
+    prior_photo_optical_thickness: list[float] = key([1.3, 0.4], (
+        "photos: [mean, sigma] of the Gaussian prior on log10 of the cloud's optical thickness (the balls' area-weighted "
+        "geometric mean through their centres; tau 20, 3-130 at 2 sigma: cumulus). One photo leaves the optical thickness "
+        "nearly undetermined (the image's loss is flat from tau 2 to 13 on Cu-N091); sigma 0 = none"), min_length=2,
+        max_length=2)
     prior_exposure_sigma: float = key(2.0, (
         "photos: sigma of the prior on the exposure around its initial least-squares estimate (0 = none)"), unit="stops", ge=0.0)
     sun_above_horizon: bool = key(True, "with priors: a fitted sun stays 0.5-89.5 deg above the horizon")
@@ -167,6 +176,13 @@ class FitOptions(Schema):
     def _mean_sigma(cls, value: list[float]) -> list[float]:
         if not value[1] > 0:
             raise fail("invalid value", expected="[mean, sigma] with sigma > 0", got=value)
+        return value
+
+    @field_validator("prior_photo_optical_thickness")
+    @classmethod
+    def _mean_sigma_or_off(cls, value: list[float]) -> list[float]:
+        if not value[1] >= 0:
+            raise fail("invalid value", expected="[mean, sigma] with sigma >= 0 (0 = no prior)", got=value)
         return value
 
     @model_validator(mode="after")

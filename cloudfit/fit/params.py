@@ -372,7 +372,7 @@ class SceneModel:
 def sky_light_part(out) -> torch.Tensor:
     """The sky's light on the cloud in a render: every ``sky*`` component (the background excluded)."""
     parts = [v for k, v in out.components.items() if k.startswith("sky")]
-    return sum(parts) if parts else out.radiance.new_zeros(out.radiance.shape)
+    return torch.stack(parts).sum(0) if parts else out.radiance.new_zeros(out.radiance.shape)
 
 
 def state_from_scene(scene, balls=None, dtype=torch.float64) -> CloudState:

@@ -20,6 +20,9 @@ g                   N(0.85, 0.05)                            Mie mean cosine of 
                                                              visible light: 0.84-0.87
 log10(1 - albedo)   N(-3.5, 0.75)                            water clouds in visible light: albedo
                                                              0.99-0.99999 at 2 sigma
+log10 tau (photos)  N(1.3, 0.4)                              cumulus optical thickness 3-130 at 2 sigma
+                                                             (tau 20 at the centre): one photo leaves
+                                                             tau flat over a decade (tau 2-13 on Cu-N091)
 exposure (photos)   N(initial estimate, 2 stops)             keeps a photo's unknown gain finite
 gain (renders)      N(0, log2(1 + model_error)) stops        the forward model's brightness error
                                                              (absorbed here, not in g and density)
@@ -41,7 +44,7 @@ import torch
 class Prior:
     """A Gaussian prior N(mean, sigma^2) on one scalar function of the state."""
 
-    quantity: str  # "g", "log10_one_minus_albedo", "exposure_stops"
+    quantity: str  # "g", "log10_one_minus_albedo", "exposure_stops", "log10_ball_optical_thickness"
     mean: float
     sigma: float
 
@@ -52,6 +55,8 @@ class Prior:
             return torch.log10(torch.clamp(1.0 - state.albedo, min=1e-12))
         if self.quantity == "exposure_stops":
             return state.exposure_stops
+        if self.quantity == "log10_ball_optical_thickness":
+            return log10_ball_optical_thickness(state)
         raise ValueError(f"unknown prior quantity {self.quantity!r}")
 
     def residual(self, state) -> torch.Tensor:
@@ -59,6 +64,19 @@ class Prior:
 
     def to_json(self) -> dict:
         return dict(quantity=self.quantity, mean=self.mean, sigma=self.sigma)
+
+
+def log10_ball_optical_thickness(state) -> torch.Tensor:
+    """log10 of the cloud's optical thickness as its balls state it: the area-weighted (radius^2)
+    geometric mean of each ball's optical depth through its centre, extinction x density x radius x
+    the kernel's chord (``params.ball_kernel_chord``). A smooth function of the state (the optical
+    depth along the camera rays, reported by the uncertainties, also counts where balls overlap, so
+    it is somewhat larger); safe at zero density (clamped at 1e-6)."""
+    from cloudfit.fit.params import ball_kernel_chord
+
+    tau = state.extinction_scale * state.densities * state.radii * ball_kernel_chord()
+    w = state.radii.detach() ** 2
+    return (w * torch.log10(torch.clamp(tau, min=1e-6))).sum() / torch.clamp(w.sum(), min=1e-30)
 
 
 def build_priors(options, free, state, kind: str) -> list[Prior]:
@@ -71,6 +89,9 @@ def build_priors(options, free, state, kind: str) -> list[Prior]:
         out.append(Prior("g", float(options.prior_g[0]), float(options.prior_g[1])))
     if "albedo" in free:
         out.append(Prior("log10_one_minus_albedo", float(options.prior_albedo[0]), float(options.prior_albedo[1])))
+    if kind == "photo" and "densities" in free and options.prior_photo_optical_thickness[1] > 0:
+        mean, sigma = options.prior_photo_optical_thickness
+        out.append(Prior("log10_ball_optical_thickness", float(mean), float(sigma)))
     if "exposure" in free and kind == "photo" and options.prior_exposure_sigma > 0:
         out.append(Prior("exposure_stops", float(state.exposure_stops), float(options.prior_exposure_sigma)))
     elif "exposure" in free and kind != "photo" and options.model_error > 0:  # known exposure, model error
