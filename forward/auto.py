@@ -26,8 +26,10 @@ cumulus measured 1/n to 1/n^1.5 against Mitsuba),
 
 where |X| = sqrt(mean over cloud pixels X^2) / mean(L) (all colours; cloud: alpha > 0.5). For
 n >= 6 the error is predicted, not rendered. ``auto`` takes the first candidate in cost order with
-e <= tolerance; when none does, the finest ordinates, reported as not meeting it (and, when the
-spatial error alone is above the tolerance, the report says to lower ``render.ms_downsample``).
+e <= tolerance; when none does, the cheapest candidate within a quarter of the tolerance of the best
+estimate (where the grid's own error dominates, more directions buy nearly nothing), reported as not
+meeting it (and, when the spatial error alone is above the tolerance, the report says to lower
+``render.ms_downsample``).
 
 What the estimate does not see (the report's ``not_estimated``): the ray march's step, the first
 order (exact at any voxel optical depth, forward/first_order.py), and departures from the assumed
@@ -51,6 +53,7 @@ if TYPE_CHECKING:
     from forward.render import RenderResult
 
 PREVIEW_PIXELS = 128
+UNMET_MARGIN = 0.25  # when no candidate meets the tolerance: the cheapest within this x tolerance of the best
 ORDINATES_LADDER = (2, 4, 6, 8)
 # a candidate: (label, multiple_scattering, ordinates_n)
 Candidate = tuple[str, str, int]
@@ -159,15 +162,20 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
             break
     met = chosen is not None
     if chosen is None:
-        chosen = candidates()[-1]
+        # nothing meets the tolerance: more angular resolution buys less than a quarter of the
+        # tolerance beyond the cheapest candidate within that margin of the best (where the grid's
+        # own error dominates, n = 8 costs ~4x n = 4 for almost nothing)
+        best = min(errors.values())
+        chosen = next(c for c in candidates() if c[0] in errors and errors[c[0]] <= best + UNMET_MARGIN * tol)
     label, method, n = chosen
     if met:
         why = f"{label}: the cheapest candidate whose estimated error {errors[label]:.3f} <= tolerance {tol:g}"
-    elif spatial > tol:
-        why = (f"no candidate meets tolerance {tol:g}: the multiple-scattering grid's own error is estimated at "
-               f"{spatial:.3f}; lower render.ms_downsample (now {d}) for a finer grid; using {label}")
     else:
-        why = f"no candidate meets tolerance {tol:g}; the finest ({label}) has estimated error {errors[label]:.3f}"
+        why = (f"no candidate meets tolerance {tol:g} (the best estimate is {min(errors.values()):.3f}); using {label}, the "
+               f"cheapest within {UNMET_MARGIN:g} x the tolerance of it ({errors[label]:.3f})")
+        if spatial > tol:
+            why += (f"; the multiple-scattering grid's own error is estimated at {spatial:.3f}: lower render.ms_downsample "
+                    f"(now {d}) for a finer grid")
     report = {
         "chosen": label, "method": method, "ordinates_n": n, "tolerance": tol, "met": met, "why": why,
         "estimated_error": errors, "estimated_bias": biases,

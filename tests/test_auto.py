@@ -75,7 +75,12 @@ def test_choice_never_gets_cheaper_as_the_tolerance_tightens():
 
 def test_unmet_tolerance_is_reported_with_the_reason():
     rep = _auto(20.0, 0.02).info["auto"]
-    assert not rep["met"] and rep["chosen"] == candidates()[-1][0]
+    est = rep["estimated_error"]
+    assert not rep["met"] and len(est) == len(candidates())  # every candidate was looked at
+    # the cheapest within a quarter of the tolerance of the best estimate
+    order = [c[0] for c in candidates()]
+    ok = [lab for lab in order if est[lab] <= min(est.values()) + 0.25 * 0.02]
+    assert rep["chosen"] == ok[0], rep
     assert "tolerance 0.02" in rep["why"]
     if rep["spatial_error"] > 0.02:
         assert "render.ms_downsample" in rep["why"]
