@@ -105,10 +105,14 @@ def test_photo_optical_thickness_prior():
     torch.autograd.gradcheck(lambda dd: log10_ball_optical_thickness(
         CloudState(**{**st.__dict__, "densities": dd})), (d,))
     free = ("centres", "radii", "densities", "g", "exposure")
-    assert "log10_ball_optical_thickness" in [p.quantity for p in build_priors(FitOptions(), free, st, "photo")]
-    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(FitOptions(), free, st, "render")]
-    off = FitOptions(prior_photo_optical_thickness=[1.3, 0.0])
-    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(off, free, st, "photo")]
+    on = FitOptions(prior_photo_optical_thickness=[1.3, 0.4])
+    ps = build_priors(on, free, st, "photo")
+    tau_prior = next(p for p in ps if p.quantity == "log10_ball_optical_thickness")
+    assert (tau_prior.mean, tau_prior.sigma) == (1.3, 0.4)
+    assert float(tau_prior.residual(st).detach()) == pytest.approx((expected - 1.3) / 0.4, rel=1e-12)
+    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(on, free, st, "render")]
+    # off by default (sigma 0)
+    assert "log10_ball_optical_thickness" not in [p.quantity for p in build_priors(FitOptions(), free, st, "photo")]
     with pytest.raises(Exception, match="prior_photo_optical_thickness"):
         FitOptions(prior_photo_optical_thickness=[1.3, -1.0])
 

@@ -94,11 +94,11 @@ class FitOptions(Schema):
         "renders with priors: the forward model's relative brightness error; > 0 frees the render's gain as a nuisance with "
         "prior N(0, log2(1 + model_error)) stops, which absorbs the model's brightness error instead of g and the density "
         "(measured on the Mitsuba acceptance set with 0.15: no better coverage than 0, so off by default)"), ge=0.0, le=1.0)
-    prior_photo_optical_thickness: list[float] = key([1.3, 0.4], (
-        "photos: [mean, sigma] of the Gaussian prior on log10 of the cloud's optical thickness (the balls' area-weighted "
-        "geometric mean through their centres; tau 20, 3-130 at 2 sigma: cumulus). One photo leaves the optical thickness "
-        "nearly undetermined (the image's loss is flat from tau 2 to 13 on Cu-N091); sigma 0 = none"), min_length=2,
-        max_length=2)
+    prior_photo_optical_thickness: list[float] = key([1.3, 0.0], (
+        "photos: [mean, sigma] of a Gaussian prior on log10 of the cloud's optical thickness (the balls' area-weighted "
+        "geometric mean through their centres); sigma 0 = none (the default). [1.3, 0.4] (tau 20, 3-130 at 2 sigma: cumulus) "
+        "measured on the shared photos: tau up 10-25 %, cloud RMSE 0.5-0.9 points worse (docs/fitting.md, Photos)"),
+        min_length=2, max_length=2)
     prior_exposure_sigma: float = key(2.0, (
         "photos: sigma of the prior on the exposure around its initial least-squares estimate (0 = none)"), unit="stops", ge=0.0)
     sun_above_horizon: bool = key(True, "with priors: a fitted sun stays 0.5-89.5 deg above the horizon")

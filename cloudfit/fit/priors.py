@@ -20,9 +20,10 @@ g                   N(0.85, 0.05)                            Mie mean cosine of 
                                                              visible light: 0.84-0.87
 log10(1 - albedo)   N(-3.5, 0.75)                            water clouds in visible light: albedo
                                                              0.99-0.99999 at 2 sigma
-log10 tau (photos)  N(1.3, 0.4)                              cumulus optical thickness 3-130 at 2 sigma
-                                                             (tau 20 at the centre): one photo leaves
-                                                             tau flat over a decade (tau 2-13 on Cu-N091)
+log10 tau (photos)  none (option: N(1.3, 0.4), cumulus       one photo leaves tau nearly flat over a
+                    tau 3-130 at 2 sigma)                    decade (2-13 on Cu-N091); measured, the
+                                                             prior raised tau 10-25 % and cost 0.5-0.9
+                                                             points of cloud RMSE, so it is off
 exposure (photos)   N(initial estimate, 2 stops)             keeps a photo's unknown gain finite
 gain (renders)      N(0, log2(1 + model_error)) stops        the forward model's brightness error
                                                              (absorbed here, not in g and density)
