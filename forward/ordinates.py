@@ -307,9 +307,14 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
         k_used = 0
         for k in range(m):
             w = matvec(V[k])
-            for j in range(k + 1):
-                H[j, k] = float(torch.dot(w, V[j]))
-                w = w - H[j, k].to(w.dtype) * V[j]
+            for _ in range(2 if w.dtype != torch.float64 else 1):
+                # modified Gram-Schmidt; in float32 twice ("twice is enough"): one pass loses the
+                # basis' orthogonality on large grids and GMRES stalls (a 96^3 MS grid at n = 4
+                # needed 33 iterations in float32 against 11 in float64)
+                for j in range(k + 1):
+                    h = float(torch.dot(w, V[j]))
+                    H[j, k] += h
+                    w = w - torch.as_tensor(h, dtype=w.dtype) * V[j]
             w_norm = float(w.norm())
             H[k + 1, k] = w_norm
             for j in range(k):  # apply the previous rotations
