@@ -9,14 +9,15 @@ Candidates, cheapest first (the measured cost order, docs/multiple-scattering.md
 
     none (single scattering) < diffusion < discrete_ordinates n = 2, 4, 6, 8
 
-(The paper's ``reference_pattern`` is not a candidate: it costs more than the diffusion and measured
-worse than it and the ordinates on every cloud here; it stays selectable by name.)
+(The paper's ``reference_pattern`` is not a candidate, to keep the ladder short: it costs more than
+the diffusion and the ordinates at n = 2, and is 85 % too dark on the cumulus; on thin slabs (tau 0.5)
+it can beat the diffusion (docs/data/ms_failure_maps.csv), a regime the ordinates cover. It stays
+selectable by name.)
 
 The estimate. Render the scene (through a camera of at most ``PREVIEW_PIXELS`` on the long edge) with
 the discrete ordinates at n = 2 on the scene's multiple-scattering grid (spacing h, image B), at
-n = 2 on a grid twice as coarse (2h, image A) and at n = 4 on the scene's grid (image C). With errors
-~ 1/n in angle and ~ h in space (first-order upwind sweeps; both the conservative assumption: the
-cumulus measured 1/n to 1/n^1.5 against Mitsuba),
+n = 2 on a grid twice as coarse (2h, image A) and at n = 4 on the scene's grid (image C). Assuming
+errors ~ 1/n in angle and ~ h in space (first-order upwind sweeps),
 
     spatial error at h        e_s = |B - A|
     angular error at n        e_a(n) = (4 / n) |C - B|
@@ -25,7 +26,9 @@ cumulus measured 1/n to 1/n^1.5 against Mitsuba),
     none / diffusion          e(M) = |I_M - L|
 
 where |X| = sqrt(mean over cloud pixels X^2) / mean(L) (all colours; cloud: alpha > 0.5). For
-n >= 6 the error is predicted, not rendered. ``auto`` takes the first candidate in cost order with
+n >= 6 the error is predicted, not rendered. Measured against Mitsuba on the cumulus (sun; sun + sky;
+docs/multiple-scattering.md) the estimate ranks the candidates right but is up to 34 % low, most at
+n = 4: from n = 2 to 4 the ordinates converge more slowly than 1/n. ``auto`` takes the first candidate in cost order with
 e <= tolerance; when none does, the cheapest candidate within a quarter of the tolerance of the best
 estimate (where the grid's own error dominates, more directions buy nearly nothing), reported as not
 meeting it (and, when the spatial error alone is above the tolerance, the report says to lower

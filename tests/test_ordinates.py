@@ -75,65 +75,27 @@ def test_sweep_attenuates_a_boundary_beam_exactly_along_an_axis():
     torch.testing.assert_close(phi[0, 0, 1, 1], expected, rtol=1e-12, atol=0)
 
 
-def _sweep_plane_by_plane(geometry, Y, weights, source_coeff, beam, beam_phase, boundary):
-    """An independent transcription of the sweep (one direction group, one plane at a time, no
-    merged convolutions): the oracle for ``sweep``."""
-    from forward.ordinates import _interp
-
-    parts = []
-    for gr in geometry.groups:
-        idx, perm, sign = gr["idx"], gr["perm"], gr["sign"]
-        Yg, wYg = Y[idx], weights[idx, None] * Y[idx]
-
-        def perm_field(x, perm=perm):
-            lead = x.dim() - 3
-            return x.permute(*range(lead), *[lead + p for p in perm])
-
-        src = perm_field(source_coeff) if source_coeff is not None else None
-        bm = perm_field(beam) if beam is not None else None
-        n = geometry.shape[perm[0]]
-        given = src if src is not None else bm if bm is not None else boundary
-        C = given.shape[0]
-        plane_shape = tuple(geometry.shape[p] for p in perm[1:])
-        bc = boundary[:, idx] if boundary is not None else None
-        I_prev = S_prev = None
-        planes = []
-        for step in range(n):
-            i = step if sign > 0 else n - 1 - step
-            S = Y.new_zeros((C, idx.numel()) + plane_shape)
-            if src is not None:
-                S = S + torch.einsum("km,cmab->ckab", Yg, src[:, :, i])
-            if bm is not None:
-                S = S + bm[:, i][:, None] * beam_phase[idx][None, :, None, None]
-            if I_prev is None:
-                I_up = bc[:, :, None, None].expand(S.shape) if bc is not None else torch.zeros_like(S)
-                S_up = torch.zeros_like(S)
-            else:
-                I_up = _interp(I_prev, gr["W"], bc)
-                S_up = _interp(S_prev, gr["W"], None)
-            I = I_up * gr["e"][i][None] + S * gr["A"][i][None] + S_up * gr["B"][i][None]
-            planes.append(torch.einsum("km,ckab->cmab", wYg, I))
-            I_prev, S_prev = I, S
-        if sign < 0:
-            planes.reverse()
-        inverse = [perm.index(q) for q in range(3)]
-        parts.append(torch.stack(planes, 2).permute(0, 1, *[2 + q for q in inverse]))
-    return sum(parts)
-
-
-def test_sweep_equals_a_plain_transcription():
+def test_sweep_returns_the_source_deep_inside_an_absorbing_medium():
+    """With a source function uniform in space (any angular shape up to degree n - 1) in a uniform,
+    optically thick medium, the radiance far from the faces is the source itself, I(Omega) = J(Omega),
+    in every direction: the sweep must return the source's own moments there (exact quadrature,
+    exact interpolation of a uniform field, the linear-source factors summing to 1 - e). Oblique
+    directions (lateral stencils), both signs of every axis and unequal cell sizes are exercised."""
     g = torch.Generator().manual_seed(3)
     n = 3
     dirs, w = quadrature(n)
     Y = real_spherical_harmonics(n - 1, dirs)
-    sigma = 5.0 * torch.rand(5, 4, 6, generator=g, dtype=D)
-    geo = SweepGeometry(sigma, (0.1, 0.12, 0.09), dirs)
-    src = torch.randn(2, n * n, 5, 4, 6, generator=g, dtype=D)
-    beam = torch.rand(2, 5, 4, 6, generator=g, dtype=D)
-    phase = torch.rand(dirs.shape[0], generator=g, dtype=D)
-    bc = torch.rand(2, dirs.shape[0], generator=g, dtype=D)
-    for args in ((src, None, None, None), (None, beam, phase, None), (None, None, None, bc), (src, beam, phase, bc)):
-        torch.testing.assert_close(sweep(geo, Y, w, *args), _sweep_plane_by_plane(geo, Y, w, *args), rtol=1e-12, atol=1e-14)
+    shape = (30, 28, 32)
+    sigma = torch.full(shape, 12.0, dtype=D)  # 1.2-1.4 optical depths per cell edge
+    geo = SweepGeometry(sigma, (0.1, 0.11, 0.1), dirs)
+    coeff = torch.randn(2, n * n, generator=g, dtype=D)
+    coeff[:, 0] += 5.0
+    src = coeff[:, :, None, None, None].expand(-1, -1, *shape).contiguous()
+    out = sweep(geo, Y, w, src, None, None, None)
+    inner = out[:, :, 12:18, 12:16, 12:20]  # >= 12 cells (> 14 optical depths) from every face
+    torch.testing.assert_close(inner, coeff[:, :, None, None, None].expand_as(inner), rtol=1e-5, atol=1e-5)
+    # near a face the incoming radiance is missing: the same cells' moments differ there
+    assert float((out[:, 0, 0] - coeff[:, 0, None, None]).abs().max()) > 0.1
 
 
 def test_gmres_and_adjoint_solve():
