@@ -194,22 +194,44 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     return torch.stack([upsample(j[c], cspec, spec) for c in range(3)], 0), info
 
 
-def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> tuple[torch.Tensor, dict]:
+def sky_shapes(sky, dtype) -> tuple[object, torch.Tensor]:
+    """The sky as a sum of angular shapes times colours: radiance(d) = sum_j shape_j(d) colour_j.
+    Returns (shapes: callable directions (K, 3) -> (K, J), colours (J, 3)). A ``ConstantSky`` is one
+    shape (two with a ground radiance: the upper and the lower hemisphere), so the ordinates solve,
+    linear in its boundary source, carries J = 1 or 2 channels instead of three colours (exact, and
+    exactly differentiable in the radiances); any other sky is its three colours (J = 3)."""
+    from forward.sky_light import as_radiance_function
+
+    rad = getattr(sky, "radiance", None)
+    if rad is not None and not callable(rad):
+        up = torch.as_tensor(rad).to(dtype).reshape(3)
+        ground = getattr(sky, "ground_radiance", None)
+        if ground is None:
+            return (lambda d: torch.ones(d.shape[0], 1, dtype=d.dtype, device=d.device)), up[None]
+        below = lambda d: (d[:, 2:3] < 0).to(d.dtype)  # noqa: E731 (the convention of as_radiance_function)
+        return (lambda d: torch.cat([1 - below(d), below(d)], 1)), torch.stack([up, torch.as_tensor(ground).to(dtype)])
+    radiance = as_radiance_function(sky)
+    return radiance, torch.eye(3, dtype=dtype)
+
+
+def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """All orders of sky light from the discrete-ordinates solve (``forward.ordinates``): the sky's
     radiance enters at the grid's faces in every direction of the quadrature (its K directions are
-    the sky elements), no beam. Returns (3, M, nx, ny, nz) source-function coefficients of the
-    scaled problem (integrate with sigma') and info."""
+    the sky elements), no beam. Returns (J, M, nx, ny, nz) source-function coefficients of the
+    scaled problem (integrate with sigma') per sky shape, the shapes' colours (J, 3) (``sky_shapes``:
+    radiance = sum_j J_j colour_j) and info."""
     from forward.ordinates import ordinates_source
-    from forward.sky_light import as_radiance_function
 
     dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
     sigma_c, cspec = downsample(extinction, spec, settings.ms_downsample)
-    radiance = as_radiance_function(sky)
+    shapes, colours = sky_shapes(sky, extinction.dtype)
 
-    def boundary(directions):  # (K, 3) towards the sky -> (K, 3) RGB radiance
-        return radiance(directions.to(extinction.dtype)).to(dt)
+    def boundary(directions):  # (K, 3) towards the sky -> (K, J) radiance per shape
+        return shapes(directions.to(extinction.dtype)).to(dt)
 
     coeff, info = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                    None, None, n=settings.ordinates_n, boundary_radiance=boundary,
                                    tol=settings.ordinates_tol)
-    return torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(3)], 0), info
+    info = dict(info, sky_shapes=int(colours.shape[0]))
+    fields = torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(coeff.shape[0])], 0)
+    return fields, colours, info

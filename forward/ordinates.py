@@ -278,6 +278,51 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
     return cast(torch.Tensor, sum(parts))
 
 
+def _interp_transpose(y: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """The adjoint of ``_interp`` with zero padding: <_interp(x), y> = <x, _interp_transpose(y)>."""
+    return F.conv_transpose2d(y, W[:, None].to(y.dtype), padding=1, groups=y.shape[1])
+
+
+def sweep_transpose(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor,
+                    adjoint_moments: torch.Tensor) -> torch.Tensor:
+    """The exact transpose of ``sweep`` in its source (no beam, no boundary): for moments' adjoints
+    G (C, M, nx, ny, nz) the source coefficients' adjoints (C, M, nx, ny, nz), so that
+    <sweep(geometry, Y, w, s, None, None, None), G> = <s, sweep_transpose(geometry, Y, w, G)>.
+
+    The adjoint solve's operator: each direction's recurrence I_i = e_i interp(I_(i-1)) + A_i S_i +
+    B_i interp(S_(i-1)) run backwards, from the downwind face to the upwind one, with the transposed
+    interpolation stencil. One transposed sweep costs about one sweep; differentiating through a
+    retained sweep graph (what autograd would do) costs several and keeps the graph in memory."""
+    parts = []
+    for gr in geometry.groups:
+        idx, perm, sign = gr["idx"], gr["perm"], gr["sign"]
+        Yg, wYg = Y[idx], weights[idx, None] * Y[idx]
+        lead = adjoint_moments.dim() - 3
+        G = adjoint_moments.permute(*range(lead), *[lead + p for p in perm])  # (C, M, n, nb, nc)
+        n = geometry.shape[perm[0]]
+        I_next = S_next = None  # the downstream plane's adjoints times its e and B
+        planes = []
+        for step in range(n - 1, -1, -1):  # downwind to upwind
+            i = step if sign > 0 else n - 1 - step
+            I_bar = torch.einsum("km,cmab->ckab", wYg, G[:, :, i])
+            S_bar = None
+            if I_next is not None:
+                assert S_next is not None
+                C = I_next.shape[0]
+                both = _interp_transpose(torch.cat([I_next, S_next], 0), gr["W"])
+                I_bar = I_bar + both[:C]
+                S_bar = both[C:]
+            S_bar = I_bar * gr["A"][i][None] + (S_bar if S_bar is not None else 0.0)
+            planes.append(torch.einsum("km,ckab->cmab", Yg, S_bar))
+            I_next, S_next = I_bar * gr["e"][i][None], I_bar * gr["B"][i][None]
+        if sign > 0:
+            planes.reverse()  # collected downwind first: back to storage order
+        moments = torch.stack(planes, 2)
+        inverse = [perm.index(q) for q in range(3)]
+        parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
+    return cast(torch.Tensor, sum(parts))
+
+
 # ---------------------------------------------------------------------------------------------
 # Krylov solve with an adjoint
 
@@ -355,8 +400,9 @@ class _ImplicitSolve(torch.autograd.Function):
     @staticmethod
     def forward(ctx, b, T, options, *params):
         shape = b.shape
+        solver_options = {k: v for k, v in options.items() if not k.startswith("_")}
         with torch.no_grad():
-            x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **options)
+            x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **solver_options)
         ctx.T, ctx.options, ctx.shape = T, options, shape
         out = x.reshape(shape)
         ctx.save_for_backward(out, *params)  # the output itself: in a double backward x carries its graph
@@ -370,19 +416,24 @@ class _ImplicitSolve(torch.autograd.Function):
         opts = {k: v for k, v in ctx.options.items() if not k.startswith("_")}
         if torch.is_grad_enabled():
             return _ImplicitSolve._differentiable_backward(ctx.T, opts, shape, x, params, grad_x, ctx.needs_input_grad)
+        explicit = ctx.options.get("_transpose")
+        wanted_any = any(p.requires_grad for p in params)
         with torch.enable_grad():
-            xd = x.detach().requires_grad_(True)
+            xd = x.detach().requires_grad_(explicit is None)
             pd = [p.detach().requires_grad_(p.requires_grad) for p in params]
-            y = ctx.T(xd, *pd)
+            y = ctx.T(xd, *pd) if explicit is None or wanted_any else None
 
             def transpose(v):
+                if explicit is not None:  # the operator's own transpose: no graph walk per iteration
+                    with torch.no_grad():
+                        return explicit(v.reshape(shape), *[p.detach() for p in pd]).reshape(-1)
                 (gv,) = torch.autograd.grad(y, xd, v.reshape(shape), retain_graph=True)
                 return gv.reshape(-1)
 
             lam, _ = gmres(lambda v: v - transpose(v), grad_x.reshape(-1).contiguous(), **opts)
             lam = lam.reshape(shape)
             wanted = [p for p in pd if p.requires_grad]
-            grads = torch.autograd.grad(y, wanted, lam, allow_unused=True) if wanted else []
+            grads = torch.autograd.grad(y, wanted, lam, allow_unused=True) if wanted and y is not None else []
         it = iter(grads)
         out = [next(it) if p.requires_grad else None for p in pd]
         return (lam, None, None, *out)
@@ -408,9 +459,15 @@ class _ImplicitSolve(torch.autograd.Function):
         return (lam, None, None, *out)
 
 
-def implicit_linear_solve(T, b: torch.Tensor, params: tuple, **options) -> tuple[torch.Tensor, dict]:
-    """Solve x = T(x, *params) + b (GMRES), differentiable in b and params by the adjoint."""
+def implicit_linear_solve(T, b: torch.Tensor, params: tuple, transpose=None, **options) -> tuple[torch.Tensor, dict]:
+    """Solve x = T(x, *params) + b (GMRES), differentiable in b and params by the adjoint.
+
+    ``transpose(v, *params)``, when given, is T's exact transpose in x (T^T v); the adjoint solve
+    then uses it instead of walking a retained autograd graph of T in every iteration (first
+    derivatives only: a double backward still differentiates through T)."""
     opts = dict(options)
+    if transpose is not None:
+        opts["_transpose"] = transpose
     x = _ImplicitSolve.apply(b, T, opts, *params)
     return x, (opts.get("_info") or [{}])[-1]
 
@@ -481,7 +538,11 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         g = geo if not torch.is_grad_enabled() or not sigma_s_.requires_grad else SweepGeometry(sigma_s_, spacing, dirs)
         return sweep(g, Y, w, a_m_[None, :, None, None, None] * phi, None, None, None)
 
-    phi, info = implicit_linear_solve(T_params, b, (a_m, sigma_s), tol=tol, restart=restart, max_iter=max_iter)
+    def T_transpose(v, a_m_, sigma_s_):  # sigma_s_ has the values geo was built from
+        return a_m_[None, :, None, None, None] * sweep_transpose(geo, Y, w, v)
+
+    phi, info = implicit_linear_solve(T_params, b, (a_m, sigma_s), transpose=T_transpose, tol=tol, restart=restart,
+                                      max_iter=max_iter)
     coeff = a_m[None, :, None, None, None] * phi
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
                 seconds=time.perf_counter() - t0)

@@ -282,7 +282,7 @@ def render(
         # (forward.orders.sky_ordinates_source); no sky elements
         from forward.orders import sky_ordinates_source
 
-        sky_do, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings)  # (3, M, ...)
+        sky_do, sky_colours, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings)  # (J, M, ...)
         info["sky_ordinates"] = sky_do_info
         channels.extend(list(sky_do.flatten(0, 1)))
         names.extend(["sky_ordinates"] * (sky_do.shape[0] * sky_do.shape[1]))
@@ -377,8 +377,9 @@ def render(
             idx = [k for k, m in enumerate(names) if m == name]
             coeff = values[:, idx].reshape(values.shape[0], len(idx) // settings.ordinates_n**2, -1)  # (S, C, M)
             j = torch.stack([evaluate_harmonics(coeff[:, c], -ray_dir) for c in range(coeff.shape[1])], -1)
-            j = j.clamp_min(0.0)  # -ray_dir: the light travelling to the eye
-            do_sources.append(j * irradiance if name == "sun_ordinates" else j)
+            # -ray_dir: the light travelling to the eye; the sky's shapes mixed into RGB
+            j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)
+            do_sources.append(j.clamp_min(0.0))
         rad_do, t_scaled, _ = composite(samples, factor * dtau, torch.cat(do_sources, 1))
         for i, name in enumerate(do_names):
             scaled_parts[name] = rad_do[:, 3 * i : 3 * i + 3]

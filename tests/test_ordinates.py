@@ -17,6 +17,7 @@ from forward.ordinates import (
     quadrature,
     real_spherical_harmonics,
     sweep,
+    sweep_transpose,
 )
 
 D = torch.float64
@@ -227,3 +228,70 @@ def test_conservative_cloud_vanishes_in_a_uniform_sky():
     assert float(rel.abs().max()) < 1e-3
     old = render(grid, med, sun, sky, cam, RenderSettings(multiple_scattering="diffusion", sky_elements=26))
     assert float((old.radiance / sky.radiance - 1)[cloud].mean()) < -0.1  # the check can tell
+
+
+@pytest.mark.parametrize("n, shape, spacing", [(2, (5, 4, 6), (0.1, 0.13, 0.07)), (4, (6, 7, 5), (0.2, 0.1, 0.1)),
+                                               (5, (4, 5, 6), (0.1, 0.1, 0.3))])
+def test_sweep_transpose_is_the_exact_transpose(n, shape, spacing):
+    """<sweep(s), G> = <s, sweep_transpose(G)> for random sources and adjoints on unequal cells
+    (every axis dominant for some directions, both signs): the adjoint solve's operator is the
+    transpose of the forward one to rounding, so the gradients it gives are the exact gradients
+    of the discrete solve; and a deliberately mirrored stencil fails the identity."""
+    torch.manual_seed(n)
+    sigma = torch.rand(shape, dtype=D) * 10
+    dirs, w = quadrature(n, dtype=D)
+    Y = real_spherical_harmonics(n - 1, dirs)
+    geo = SweepGeometry(sigma, spacing, dirs)
+    s = torch.randn((2, n * n) + shape, dtype=D)
+    G = torch.randn((2, n * n) + shape, dtype=D)
+    lhs = float((sweep(geo, Y, w, s, None, None, None) * G).sum())
+    assert abs(lhs - float((s * sweep_transpose(geo, Y, w, G)).sum())) < 1e-12 * max(1.0, abs(lhs))
+    for gr in geo.groups:
+        gr["W"] = gr["W"].flip(-1, -2)
+    assert abs(lhs - float((s * sweep_transpose(geo, Y, w, G)).sum())) > 1e-6 * abs(lhs)
+
+
+@pytest.mark.parametrize("ground", [False, True])
+def test_constant_sky_solved_as_one_shape_equals_the_three_colours(ground):
+    """A ConstantSky goes through the ordinates solve as one angular shape (two with a ground
+    radiance) times its colours; a callable sky with the same radiance takes the general path (the
+    three colours solved together). Same image and same gradients in the sky radiance."""
+    from forward.grid import DensityGrid
+    from forward.lights import ConstantSky, Sun
+    from forward.metaballs import voxelize_metaballs
+    from forward.render import RenderSettings, render
+
+    c, r, d, spec, cam = _two_ball_scene(6, 3)
+    grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+    settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=3,
+                              ordinates_tol=1e-10, ms_downsample=1, sky_elements=6)
+    med = Medium(torch.tensor(8.0, dtype=D), 0.97, 0.7, "henyey_greenstein", 0.0)
+    sun = Sun(torch.tensor([0.0, 0.0, 1.0], dtype=D), torch.zeros(3, dtype=D))
+
+    def images(radiance, ground_radiance):
+        constant = ConstantSky(radiance, ground_radiance)
+
+        class General:  # any sky with a radiance(directions) method
+            @staticmethod
+            def radiance(directions):
+                up = radiance.expand(*directions.shape[:-1], 3)
+                if ground_radiance is None:
+                    return up
+                return torch.where(directions[..., 2:3] < 0, ground_radiance.expand_as(up), up)
+
+        return [render(grid, med, sun, sky, cam, settings) for sky in (constant, General())]
+
+    rad = torch.tensor([0.2, 0.3, 0.5], dtype=D, requires_grad=True)
+    gr = torch.tensor([0.1, 0.08, 0.05], dtype=D, requires_grad=True) if ground else None
+    a, b = images(rad, gr)
+    assert a.info["sky_ordinates"]["sky_shapes"] == (2 if ground else 1)
+    assert b.info["sky_ordinates"]["sky_shapes"] == 3
+    ia, ib = a.components["sky_ordinates"], b.components["sky_ordinates"]
+    assert float(ia.detach().max()) > 0.01
+    assert torch.allclose(ia, ib, rtol=1e-7, atol=1e-12)
+    weights = torch.linspace(0.5, 1.5, ia.numel(), dtype=D).reshape(ia.shape)
+    wrt = [rad] + ([gr] if gr is not None else [])
+    ga = torch.autograd.grad((ia * weights).sum(), wrt)
+    gb = torch.autograd.grad((ib * weights).sum(), wrt)
+    for x, y in zip(ga, gb, strict=True):
+        assert float(x.abs().max()) > 0 and torch.allclose(x, y, rtol=1e-6, atol=1e-12)
