@@ -24,6 +24,7 @@ directional one; ``sources_at_samples`` turns the interpolated channels into per
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import cast
 
 import torch
@@ -194,7 +195,7 @@ def sky_higher_order_source(extinction, spec: GridSpec, medium, sky, camera, set
     return torch.stack([upsample(j[c], cspec, spec) for c in range(3)], 0), info
 
 
-def sky_shapes(sky, dtype) -> tuple[object, torch.Tensor]:
+def sky_shapes(sky, dtype) -> tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tensor]:
     """The sky as a sum of angular shapes times colours: radiance(d) = sum_j shape_j(d) colour_j.
     Returns (shapes: callable directions (K, 3) -> (K, J), colours (J, 3)). A ``ConstantSky`` is one
     shape (two with a ground radiance: the upper and the lower hemisphere), so the ordinates solve,

@@ -427,6 +427,7 @@ class _ImplicitSolve(torch.autograd.Function):
                 if explicit is not None:  # the operator's own transpose: no graph walk per iteration
                     with torch.no_grad():
                         return explicit(v.reshape(shape), *[p.detach() for p in pd]).reshape(-1)
+                assert y is not None  # built whenever no explicit transpose is given
                 (gv,) = torch.autograd.grad(y, xd, v.reshape(shape), retain_graph=True)
                 return gv.reshape(-1)
 
