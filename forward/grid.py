@@ -110,3 +110,32 @@ def slab_grid(nz: int = 16, half: float = 1.5, nxy: int | None = None, dtype=tor
     v = torch.zeros(spec.shape, dtype=dtype)
     v[:, :, 1 : 1 + nz] = 1.0
     return DensityGrid(v, spec)
+
+
+def trilinear_corners(spec: GridSpec, points: Points) -> tuple[Tensor, Tensor]:
+    """The 8 voxels and trilinear weights that ``sample_grid`` (zero padding) uses at each point:
+    flat voxel indices (S, 8) (int64, x-major like ``values.reshape(-1)``) and weights (S, 8), 0 for
+    corners outside the grid (their index is clamped to a valid one). Not differentiable in the
+    points. With these, fields stored channels-last (V, ...) are sampled by gathering whole rows,
+    which is several times faster than ``grid_sample`` for many channels."""
+    p = points.reshape(-1, 3).detach()
+    lo = torch.tensor(spec.lower, dtype=p.dtype, device=p.device)
+    h = torch.tensor(spec.spacing, dtype=p.dtype, device=p.device)
+    n = torch.tensor(spec.shape, device=p.device)
+    u = (p - lo) / h - 0.5
+    i0 = torch.floor(u)
+    f = u - i0
+    i0 = i0.long()
+    idx = []
+    wts = []
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                off = torch.tensor([cx, cy, cz], device=p.device)
+                i = i0 + off
+                inside = ((i >= 0) & (i < n)).all(-1)
+                w = torch.where(off.bool(), f, 1 - f).prod(-1) * inside.to(p.dtype)
+                ic = torch.minimum(i.clamp_min(0), n - 1)
+                idx.append((ic[:, 0] * n[1] + ic[:, 1]) * n[2] + ic[:, 2])
+                wts.append(w)
+    return torch.stack(idx, 1), torch.stack(wts, 1)

@@ -86,11 +86,14 @@ def _float(x) -> float:
     return float(torch.as_tensor(x).detach())
 
 
-def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_direction, camera, settings):
+def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_direction, camera, settings,
+                        towards_eye: bool = False):
     """Per-voxel sources of the orders >= 2, radiance per unit sun irradiance, (C, nx, ny, nz) each,
     keyed "sun_order2", "sun_order3" (pattern, C = 1), "sun_beyond_3rd" (the diffusion's directional
-    source, C = 4; ``sources_at_samples`` subtracts the pattern's orders from it) or "sun_diffusion"
-    (diffusion alone, C = 4); and an info dict saying what was done."""
+    source, C = 4; ``sources_at_samples`` subtracts the pattern's orders from it), "sun_diffusion"
+    (diffusion alone, C = 4) or "sun_ordinates" (C = M harmonics, or C = 1 already evaluated towards
+    the camera's eye with ``towards_eye``: ``forward.ordinates.project_towards_eye``); and an info
+    dict saying what was done."""
     method = settings.multiple_scattering
     from forward.render import MULTIPLE_SCATTERING_METHODS
 
@@ -134,6 +137,10 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                         scaled_t.to(dt), sun_direction.to(dt), n=n, tol=settings.ordinates_tol)
         info["ordinates"] = oinfo
+        if towards_eye:
+            from forward.ordinates import project_towards_eye
+
+            coeff = project_towards_eye(coeff, cspec, camera.position)[:, None]
         parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)
@@ -215,12 +222,14 @@ def sky_shapes(sky, dtype) -> tuple[Callable[[torch.Tensor], torch.Tensor], torc
     return radiance, torch.eye(3, dtype=dtype)
 
 
-def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> tuple[torch.Tensor, torch.Tensor, dict]:
+def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings,
+                         eye: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """All orders of sky light from the discrete-ordinates solve (``forward.ordinates``): the sky's
     radiance enters at the grid's faces in every direction of the quadrature (its K directions are
     the sky elements), no beam. Returns (J, M, nx, ny, nz) source-function coefficients of the
-    scaled problem (integrate with sigma') per sky shape, the shapes' colours (J, 3) (``sky_shapes``:
-    radiance = sum_j J_j colour_j) and info."""
+    scaled problem (integrate with sigma') per sky shape (with ``eye``: (J, 1, nx, ny, nz), already
+    evaluated towards it, ``forward.ordinates.project_towards_eye``), the shapes' colours (J, 3)
+    (``sky_shapes``: radiance = sum_j J_j colour_j) and info."""
     from forward.ordinates import ordinates_source
 
     dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
@@ -234,5 +243,9 @@ def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings) -> t
                                    None, None, n=settings.ordinates_n, boundary_radiance=boundary,
                                    tol=settings.ordinates_tol)
     info = dict(info, sky_shapes=int(colours.shape[0]))
+    if eye is not None:
+        from forward.ordinates import project_towards_eye
+
+        coeff = project_towards_eye(coeff, cspec, eye)[:, None]
     fields = torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(coeff.shape[0])], 0)
     return fields, colours, info

@@ -327,9 +327,50 @@ def sweep_transpose(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Ten
 # Krylov solve with an adjoint
 
 
+class _KrylovBasis:
+    """The GMRES basis V as rows of (chunk, N) blocks allocated as needed (never the whole restart
+    length up front: on a 96^3 grid one vector is tens of millions of numbers), with the two
+    BLAS-2 products that classical Gram-Schmidt needs."""
+
+    def __init__(self, like: torch.Tensor, chunk: int = 8):
+        self.like, self.chunk, self.size = like, chunk, 0
+        self.blocks: list[torch.Tensor] = []
+
+    def append(self, v: torch.Tensor) -> None:
+        if self.size == len(self.blocks) * self.chunk:
+            self.blocks.append(self.like.new_empty((self.chunk, self.like.numel())))
+        self.blocks[-1][self.size % self.chunk] = v
+        self.size += 1
+
+    def __getitem__(self, k: int) -> torch.Tensor:
+        return self.blocks[k // self.chunk][k % self.chunk]
+
+    def _rows(self):
+        for i, blk in enumerate(self.blocks):
+            rows = min(self.chunk, self.size - i * self.chunk)
+            if rows > 0:
+                yield i * self.chunk, blk[:rows]
+
+    def project(self, w: torch.Tensor) -> torch.Tensor:
+        """V w, (size,)."""
+        return torch.cat([torch.mv(rows, w) for _, rows in self._rows()])
+
+    def combine(self, h: torch.Tensor) -> torch.Tensor:
+        """V^T h, (N,)."""
+        out = torch.zeros_like(self.like)
+        for start, rows in self._rows():
+            out.addmv_(rows.t(), h[start : start + rows.shape[0]])
+        return out
+
+
 def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_iter: int = 300):
     """Restarted GMRES for A x = b (flat tensors; matvec(x) = A x). Returns (x, info) with
-    info = dict(iterations, relative_residual, converged)."""
+    info = dict(iterations, relative_residual, converged).
+
+    Orthogonalisation: classical Gram-Schmidt done twice (CGS2, "twice is enough": as stable as
+    modified Gram-Schmidt and made of two matrix-vector products per pass instead of 2 k vector
+    operations; one pass of MGS in float32 lost the basis' orthogonality on a 96^3 grid and GMRES
+    stalled at 33 iterations instead of 11)."""
     x = torch.zeros_like(b)
     bnorm = float(b.norm())
     if bnorm == 0.0:
@@ -343,7 +384,8 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
         if rel <= tol:
             break
         m = min(restart, max_iter - total)
-        V = [r / beta]
+        V = _KrylovBasis(b)
+        V.append(r / beta)
         H = torch.zeros(m + 1, m, dtype=torch.float64)
         g = torch.zeros(m + 1, dtype=torch.float64)
         g[0] = beta
@@ -352,14 +394,10 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
         k_used = 0
         for k in range(m):
             w = matvec(V[k])
-            for _ in range(2 if w.dtype != torch.float64 else 1):
-                # modified Gram-Schmidt; in float32 twice ("twice is enough"): one pass loses the
-                # basis' orthogonality on large grids and GMRES stalls (a 96^3 MS grid at n = 4
-                # needed 33 iterations in float32 against 11 in float64)
-                for j in range(k + 1):
-                    h = float(torch.dot(w, V[j]))
-                    H[j, k] += h
-                    w = w - torch.as_tensor(h, dtype=w.dtype) * V[j]
+            for _ in range(2):
+                h = V.project(w)
+                w = w - V.combine(h)
+                H[: k + 1, k] += h.to(torch.float64).cpu()
             w_norm = float(w.norm())
             H[k + 1, k] = w_norm
             for j in range(k):  # apply the previous rotations
@@ -554,3 +592,58 @@ def evaluate_harmonics(coeff: torch.Tensor, directions: torch.Tensor) -> torch.T
     """sum_m coeff[..., m] Y_m(direction) for per-sample coefficients (S, M) and directions (S, 3)."""
     l_max = int(round(math.sqrt(coeff.shape[-1]))) - 1
     return (coeff * real_spherical_harmonics(l_max, directions.to(coeff.dtype))).sum(-1)
+
+
+def evaluate_along_rays(table: torch.Tensor, corners: torch.Tensor, weights: torch.Tensor, Y: torch.Tensor,
+                        chunk: int = 32768) -> torch.Tensor:
+    """Source functions at ray-march samples from coefficient fields stored channels-last.
+
+    Args:
+        table: (V, C, M) coefficients per voxel (C fields, M harmonics).
+        corners, weights: (S, 8) trilinear corners and weights of each sample (``forward.grid.trilinear_corners``).
+        Y: (S, M) spherical harmonics of each sample's direction.
+    Returns:
+        (S, C): sum over corners of weight x sum_m table[corner, c, m] Y[s, m]; the same as trilinear
+        interpolation of the C x M fields followed by ``evaluate_harmonics``, with whole rows gathered
+        per corner (autograd keeps only the indices, weights and harmonics)."""
+    S = corners.shape[0]
+    C, M = table.shape[1], table.shape[2]
+    out = []
+    for s0 in range(0, S, chunk):
+        idx, w, y = corners[s0 : s0 + chunk], weights[s0 : s0 + chunk], Y[s0 : s0 + chunk]
+        rows = table.index_select(0, idx.reshape(-1)).view(-1, 8 * C, M)
+        j = torch.bmm(rows, y[:, :, None].to(rows.dtype))[..., 0].view(-1, 8, C)
+        out.append((j * w[..., None].to(j.dtype)).sum(1))
+    return torch.cat(out, 0) if out else table.new_zeros((0, C))
+
+
+def towards_eye_is_smooth(spec, eye: torch.Tensor, n: int, cell_factor: int = 1, limit: float = 0.07) -> bool:
+    """Whether ``project_towards_eye`` may replace the per-sample evaluation. The direction to the
+    eye turns by at most delta = h sqrt(3) / d across a cell (h: the grid's largest spacing times
+    ``cell_factor``, the multiple-scattering grid's coarsening; d: the eye's distance from the box),
+    a degree-(n - 1) harmonic of it changes by about (n - 1) delta, and interpolating the product
+    of coefficients and harmonics instead of the coefficients alone errs by about that times the
+    coefficients' relative change across a cell (first order in h / d). Allowed while
+    (n - 1) delta <= ``limit``: measured 1.1e-3 at most at 0.058 on a coarse two-ball cloud
+    (tests/test_ordinates.py) and 6.5e-4 on the cumulus preset at n = 6 (0.055)."""
+    lo = torch.tensor(spec.lower, dtype=torch.float64)
+    hi = torch.tensor(spec.upper, dtype=torch.float64)
+    e = eye.detach().to(torch.float64).cpu()
+    d = float((e - e.clamp(lo, hi)).norm())
+    return d > 0 and (n - 1) * max(spec.spacing) * cell_factor * math.sqrt(3) / d <= limit
+
+
+def project_towards_eye(coeff: torch.Tensor, spec, eye: torch.Tensor) -> torch.Tensor:
+    """Source functions towards a pinhole camera's eye, per voxel: (C, M, nx, ny, nz) coefficients ->
+    (C, nx, ny, nz), J_c(x) = sum_m coeff[c, m](x) Y_m((eye - x) / |eye - x|).
+
+    Every camera ray through x comes from the eye, so the light that reaches the eye from x travels
+    along (eye - x) / |eye - x|: the harmonics can be summed on the grid once, and the march samples C
+    channels instead of C x M (the per-sample sum costs 8 M multiply-adds per sample and field).
+    Differs from the per-sample evaluation only by the trilinear interpolation of the harmonics
+    across a cell (``towards_eye_is_smooth``). Differentiable in the coefficients and the eye."""
+    x = spec.voxel_centres(coeff.device, coeff.dtype).reshape(-1, 3)
+    v = eye.to(coeff.dtype) - x
+    v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    Y = real_spherical_harmonics(int(round(math.sqrt(coeff.shape[1]))) - 1, v)  # (V, M)
+    return torch.einsum("cmv,vm->cv", coeff.flatten(2), Y).reshape(coeff.shape[0], *coeff.shape[2:])

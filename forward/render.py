@@ -259,14 +259,30 @@ def render(
 
     channels = [extinction, tau_sun]
     names = ["extinction", "tau_sun"]
+    # the discrete-ordinates source functions, (C, M, nx, ny, nz) spherical-harmonic coefficients per
+    # field: many channels, gathered channels-last per ray-march sample (forward.ordinates.evaluate_along_rays)
+    ordinates_fields: dict[str, torch.Tensor] = {}
+
+    # the ordinates' source functions are summed towards the eye on the grid where the direction to
+    # the eye is smooth across a cell (forward.ordinates.project_towards_eye), else per sample
+    towards_eye = False
+    if settings.multiple_scattering == "discrete_ordinates":
+        from forward.ordinates import towards_eye_is_smooth
+
+        towards_eye = towards_eye_is_smooth(spec, camera.position, settings.ordinates_n, settings.ms_downsample)
+        info["ordinates_towards_eye"] = towards_eye
 
     # scattering orders >= 2 (per unit sun irradiance), computed on the grid
     if settings.multiple_scattering != "none":
         from forward.orders import higher_order_source
 
-        higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings)
+        higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings,
+                                              towards_eye=towards_eye)
         info.update(ms_info)
         for name, source_field in higher.items():  # (C, nx, ny, nz): C = 1, or 4 for a directional source
+            if name == "sun_ordinates":  # (M or 1, nx, ny, nz): sampled channels-last, below
+                ordinates_fields["sun_ordinates"] = source_field[None]
+                continue
             channels.extend(list(source_field))
             names.extend([name] * source_field.shape[0])
         lap("multiple_scattering")
@@ -282,10 +298,10 @@ def render(
         # (forward.orders.sky_ordinates_source); no sky elements
         from forward.orders import sky_ordinates_source
 
-        sky_do, sky_colours, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings)  # (J, M, ...)
+        sky_do, sky_colours, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings,
+                                                                eye=camera.position if towards_eye else None)
         info["sky_ordinates"] = sky_do_info
-        channels.extend(list(sky_do.flatten(0, 1)))
-        names.extend(["sky_ordinates"] * (sky_do.shape[0] * sky_do.shape[1]))
+        ordinates_fields["sky_ordinates"] = sky_do
         lap("sky_light")
     elif settings.sky_elements > 0:
         from forward.sky_light import sky_light_terms
@@ -307,7 +323,14 @@ def render(
 
     # the per-segment arrays: the sampled channels, points, sources and what autograd keeps of them
     itemsize = torch.finfo(dtype).bits // 8
+    if towards_eye:  # one channel per field, sampled with the others
+        for name, projected in ordinates_fields.items():
+            channels.extend(list(projected[:, 0]))
+            names.extend([name] * projected.shape[0])
     bytes_per_segment = itemsize * (3 * len(channels) + 48)
+    if ordinates_fields and not towards_eye:  # per sample: 8 corner indices and weights, the harmonics, the fields' values
+        fields = sum(f.shape[0] for f in ordinates_fields.values())
+        bytes_per_segment += 8 * 8 + itemsize * (8 + settings.ordinates_n**2 + 3 * fields)
     voxel_data = torch.stack(channels, 0)
 
     # camera rays
@@ -365,25 +388,33 @@ def render(
     radiance_parts, transmittance, weight = composite(samples, dtau, source)
     scaled_parts = {}
     t_background = transmittance
-    do_names = [n for n in ("sun_ordinates", "sky_ordinates") if n in names]
+    do_names = [n for n in ("sun_ordinates", "sky_ordinates") if n in ordinates_fields]
     if do_names:
         # the discrete-ordinates orders belong to the delta-M scaled medium: composited with
         # sigma' = factor x sigma (forward/ordinates.py), sun and sky in one pass
-        from forward.ordinates import delta_m_scaling, evaluate_harmonics
+        from forward.grid import trilinear_corners
+        from forward.ordinates import delta_m_scaling, evaluate_along_rays, real_spherical_harmonics
 
         factor = delta_m_scaling(medium, medium.albedo, settings.ordinates_n).factor.to(dtype)
+        if towards_eye:  # already summed towards the eye: sampled with the other channels
+            j_all = torch.cat([values[:, [k for k, m in enumerate(names) if m == n]] for n in do_names], 1)
+        else:  # harmonics per ray (-ray_dir: the light travelling to the eye), gathered per sample
+            table = torch.cat([ordinates_fields[n] for n in do_names], 0)  # (C, M, nx, ny, nz)
+            table = table.flatten(2).permute(2, 0, 1)  # (V, C, M), channels-last
+            corners, corner_weights = trilinear_corners(spec, samples.points)
+            Y_rays = real_spherical_harmonics(settings.ordinates_n - 1, -directions.detach())
+            j_all = evaluate_along_rays(table, corners, corner_weights, Y_rays[samples.ray_index])  # (S, C)
         do_sources = []
+        start = 0
         for name in do_names:
-            idx = [k for k, m in enumerate(names) if m == name]
-            coeff = values[:, idx].reshape(values.shape[0], len(idx) // settings.ordinates_n**2, -1)  # (S, C, M)
-            j = torch.stack([evaluate_harmonics(coeff[:, c], -ray_dir) for c in range(coeff.shape[1])], -1)
-            # -ray_dir: the light travelling to the eye; the sky's shapes mixed into RGB
-            j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)
+            j = j_all[:, start : start + ordinates_fields[name].shape[0]]
+            start += ordinates_fields[name].shape[0]
+            j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)  # the sky's shapes into RGB
             do_sources.append(j.clamp_min(0.0))
         rad_do, t_scaled, _ = composite(samples, factor * dtau, torch.cat(do_sources, 1))
         for i, name in enumerate(do_names):
             scaled_parts[name] = rad_do[:, 3 * i : 3 * i + 3]
-        if "sky_ordinates" in names:
+        if "sky_ordinates" in ordinates_fields:
             # delta-M keeps the forward-peak-scattered sky light in the transmitted beam: the sky
             # behind the cloud is seen through T' = exp(-sigma' s) (reported as "sky_forward_peak",
             # the part of the background beyond T)

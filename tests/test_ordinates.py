@@ -295,3 +295,68 @@ def test_constant_sky_solved_as_one_shape_equals_the_three_colours(ground):
     gb = torch.autograd.grad((ib * weights).sum(), wrt)
     for x, y in zip(ga, gb, strict=True):
         assert float(x.abs().max()) > 0 and torch.allclose(x, y, rtol=1e-6, atol=1e-12)
+
+
+def test_summing_towards_the_eye_on_the_grid_equals_the_per_sample_harmonics(monkeypatch):
+    """For a pinhole camera the light reaching the eye from x travels along (eye - x) / |eye - x|, so
+    the ordinates' harmonics are summed on the grid (forward.ordinates.project_towards_eye) when the
+    direction to the eye is smooth across a cell. Against the per-sample evaluation on a camera 10 km
+    away (the criterion holds): the same image to 2e-3 (the interpolation of the harmonics across a
+    cell; measured 1.1e-3), where summing towards a mirrored eye is off by more than 1e-2; float64
+    gradcheck of the grid path in the extinction and g. (Not in the camera position: the render's
+    ray sampling is not differentiable there, even for single scattering.)"""
+    import forward.ordinates as ordinates
+    from forward.camera import PinholeCamera
+    from forward.grid import DensityGrid
+    from forward.lights import ConstantSky, Sun
+    from forward.metaballs import voxelize_metaballs
+    from forward.render import RenderSettings, render
+
+    c, r, d, spec, _ = _two_ball_scene(12, 8)
+    grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+    settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=4,
+                              ordinates_tol=1e-9, ms_downsample=1, sky_elements=6)
+    sun = Sun(torch.tensor([0.4, -0.5, 0.77], dtype=D) / torch.tensor([0.4, -0.5, 0.77], dtype=D).norm(),
+              torch.ones(3, dtype=D))
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D))
+
+    def image(ext, eye, forced=None, g=0.8):
+        if forced is not None:
+            monkeypatch.setattr(ordinates, "towards_eye_is_smooth", lambda *a, **k: forced)
+        cam = PinholeCamera(eye, torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D), 7.0, 8, 8)
+        out = render(grid, Medium(ext, 0.97, g, "henyey_greenstein", 0.0), sun, sky, cam, settings)
+        monkeypatch.undo()
+        return out
+
+    eye = torch.tensor([0.8, -10.0, 1.6], dtype=D)
+    ext = torch.tensor(10.0, dtype=D)
+    auto = image(ext, eye)
+    assert auto.info["ordinates_towards_eye"] is True
+    per_sample = image(ext, eye, forced=False)
+    assert per_sample.info["ordinates_towards_eye"] is False
+    cloud = per_sample.alpha > 0.3
+    assert int(cloud.sum()) > 10
+    for name in ("sun_ordinates", "sky_ordinates"):
+        a, b = auto.components[name][cloud], per_sample.components[name][cloud]
+        assert float(b.min()) > 0
+        assert float(((a - b).abs() / b).max()) < 2e-3, name
+    # the same check can tell a wrong direction: sum the harmonics towards a mirrored eye
+    project = ordinates.project_towards_eye
+    monkeypatch.setattr(ordinates, "project_towards_eye", lambda coeff, spec, e: project(coeff, spec, -e))
+    cam = PinholeCamera(eye, torch.zeros(3, dtype=D), torch.tensor([0.0, 0.0, 1.0], dtype=D), 7.0, 8, 8)
+    wrong = render(grid, Medium(ext, 0.97, 0.8, "henyey_greenstein", 0.0), sun, sky, cam, settings)
+    monkeypatch.undo()
+    a, b = wrong.components["sun_ordinates"][cloud], per_sample.components["sun_ordinates"][cloud]
+    assert wrong.info["ordinates_towards_eye"] is True and float(((a - b).abs() / b).max()) > 1e-2
+
+    def fn(ext, g):
+        img = image(ext, eye, forced=True, g=g).components["sun_ordinates"]
+        return (img * torch.linspace(0.5, 1.5, img.numel(), dtype=D).reshape(img.shape)).sum()[None]
+
+    settings = RenderSettings(step_voxels=0.7, multiple_scattering="discrete_ordinates", ordinates_n=2,
+                              ordinates_tol=1e-10, ms_downsample=1)
+    c, r, d, spec, _ = _two_ball_scene(6, 3)
+    grid = DensityGrid(voxelize_metaballs(c, r, d, spec), spec)
+    eye = torch.tensor([0.1, -2.0, 0.2], dtype=D)
+    inputs = (torch.tensor(6.0, dtype=D, requires_grad=True), torch.tensor(0.6, dtype=D, requires_grad=True))
+    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
