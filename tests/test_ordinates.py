@@ -6,12 +6,11 @@ import math
 import pytest
 import torch
 
+from forward.krylov import gmres, implicit_linear_solve
 from forward.lights import Medium
 from forward.ordinates import (
     SweepGeometry,
     delta_m,
-    gmres,
-    implicit_linear_solve,
     legendre_polynomials,
     phase_moments,
     quadrature,
