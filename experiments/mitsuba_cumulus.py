@@ -7,12 +7,22 @@ rerun with the same passes and spp.
     python experiments/mitsuba_cumulus.py [passes] [spp]       # sun only -> docs/data/mitsuba_cumulus.csv
     python experiments/mitsuba_cumulus.py [passes] [spp] sky   # sun + the preset's constant sky, 26
                                                                # sky elements -> mitsuba_cumulus_sky.csv
+
+cloudfit runs on THREADS torch threads (environment, default 1), each method once to warm up and
+then timed; for the ordinates also forward + backward (gradients of the image sum in the
+extinction scale and g). model_error = sqrt(block_rel_rmse^2 - mitsuba_block_noise^2) on 4x4
+blocks, pixel_model_error the same per pixel (alpha > 0.5). Mitsuba's speed is measured in the same
+run (one more pass of the same spp, mitsuba_pass_seconds_now; its threads: all cores), and
+mitsuba_seconds_at_equal_pixel_error = that pass time x passes x (mitsuba_pixel_noise /
+pixel_model_error)^2: the time Mitsuba needs for a per-pixel noise equal to the method's per-pixel
+model error (noise falls as 1/sqrt(spp)).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,7 +51,8 @@ def main() -> None:
     passes = int(sys.argv[1]) if len(sys.argv) > 1 else 4
     spp = int(sys.argv[2]) if len(sys.argv) > 2 else 128
     with_sky = len(sys.argv) > 3 and sys.argv[3] == "sky"
-    torch.set_num_threads(1)
+    threads = int(os.environ.get("THREADS", "1"))
+    torch.set_num_threads(threads)
     sc = build_scene(parse_scene(preset("cumulus")))
     sky = sc.sky if with_sky else ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
     mi = mitsuba_module()
@@ -57,26 +68,53 @@ def main() -> None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cache, runs=np.stack(runs), seconds=t_mi)
     ref = np.mean(runs, 0)
+    # Mitsuba's speed now, side by side with cloudfit's renders below: one more pass of the same spp
+    t0 = time.perf_counter()
+    render_mitsuba(sc.density, sc.medium, sc.sun, sky, sc.camera, spp=spp, seed=999)
+    t_pass = time.perf_counter() - t0
     alpha = None
     rows = []
-    for method, n in (("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0), ("discrete_ordinates", 4),
-                      ("discrete_ordinates", 6), ("discrete_ordinates", 8)):
+    ordinates = (4, 5, 6, 8) if with_sky else (4, 6, 8)  # n = 5: the cheapest that may meet the sky's targets
+    for method, n in [("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0)] + [
+            ("discrete_ordinates", k) for k in ordinates]:
         st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2),
                                  sky_elements=26 if with_sky else 0)
+        render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)  # warm-up
         t = time.perf_counter()
         res = render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)
         dt = time.perf_counter() - t
+        fwd_bwd = None
+        if method == "discrete_ordinates" and n <= 6:
+            ext = torch.as_tensor(sc.medium.extinction_scale).clone().requires_grad_(True)
+            g = torch.as_tensor(sc.medium.g).clone().requires_grad_(True)
+            t = time.perf_counter()
+            out = render(sc.density, dataclasses.replace(sc.medium, extinction_scale=ext, g=g), sc.sun, sky, sc.camera, st)
+            out.radiance.sum().backward()
+            fwd_bwd = round(time.perf_counter() - t, 2)
         img = res.radiance.detach().double().numpy()
         if alpha is None:
             alpha = res.alpha.detach().numpy()
+        pixels = alpha > 0.5
+        po, pm = img[pixels], ref[pixels]
+        noise_px = float(np.sqrt((np.stack(runs)[:, pixels].var(0, ddof=1) / passes).mean()) / pm.mean())
+        rmse_px = float(np.sqrt(((po - pm) ** 2).mean()) / pm.mean())
+        model_px = float(np.sqrt(max(rmse_px**2 - noise_px**2, 0.0)))
+        # Mitsuba's time for a per-pixel noise equal to this method's per-pixel model error
+        mitsuba_equal = t_pass * passes * (noise_px / model_px) ** 2 if model_px > 0 else float("inf")
         cloud = blocks(alpha[..., None])[..., 0] > 0.5
         bo, bm = blocks(img)[cloud], blocks(ref)[cloud]
         pass_blocks = np.stack([blocks(r)[cloud] for r in runs])
         noise = float(np.sqrt((pass_blocks.var(0, ddof=1) / passes).mean()) / bm.mean())
+        rmse = float(np.sqrt(((bo - bm) ** 2).mean()) / bm.mean())
         rows.append(dict(method=method if n == 0 else f"discrete_ordinates n={n}", seconds=round(dt, 2),
+                         forward_backward_seconds=fwd_bwd, threads=threads,
                          mean_bias=round(float(bo.mean() / bm.mean() - 1), 4),
-                         block_rel_rmse=round(float(np.sqrt(((bo - bm) ** 2).mean()) / bm.mean()), 4),
-                         mitsuba_block_noise=round(noise, 4), mitsuba_spp=spp * passes,
+                         block_rel_rmse=round(rmse, 4), model_error=round(float(np.sqrt(max(rmse**2 - noise**2, 0.0))), 4),
+                         mitsuba_block_noise=round(noise, 4), pixel_rel_rmse=round(rmse_px, 4),
+                         mitsuba_pixel_noise=round(noise_px, 4), pixel_model_error=round(model_px, 4),
+                         mitsuba_seconds_at_equal_pixel_error=round(mitsuba_equal, 1),
+                         speedup_at_equal_pixel_error=round(mitsuba_equal / dt, 1), mitsuba_pass_seconds_now=round(t_pass, 1),
+                         mitsuba_spp=spp * passes,
                          mitsuba_seconds=round(t_mi, 1), mitsuba_variant=variant))
         print(rows[-1], flush=True)
     out = OUT.with_name("mitsuba_cumulus_sky.csv") if with_sky else OUT
