@@ -1,7 +1,8 @@
 """Where each multiple-scattering method fails, on slabs (issue 3).
 
-Renderer (forward.render on a laterally wide slab grid, 1 km thick, h = 1/16 km, 3 x 3 km; default
-ms_downsample = 2, pattern size 11, r = 0.8) against the exact slab Monte Carlo
+Renderer (forward.render on a laterally wide slab grid, 1 km thick, h = 1/16 km, 6 x 6 km (a 3 km
+slab's edges moved transmission errors by up to 7 points at this sun; doubling 6 km changed a
+tau-10 slab's T0 by 0.6 points); default ms_downsample = 2, pattern size 11, r = 0.8) against the exact slab Monte Carlo
 (forward.montecarlo.slab_radiance, all orders). Sun at 60 deg zenith. Views (propagation direction of
 the light reaching the camera, mu > 0 reflected) give scattering ("phase") angles 5, 30, 60, 120 deg
 in transmission and 90, 150, 180 deg in reflection.
@@ -9,11 +10,12 @@ in transmission and 90, 150, 180 deg in reflection.
 Sweeps: one at a time around the base (tau 10, HG g 0.85, albedo 0.99): tau in (0.5 .. 100), g in
 (0.5, 0.7, 0.85, 0.95), albedo in (0.9, 0.99, 0.999, 0.99999); the tau sweep over all views is the
 2-D map tau x phase angle. Methods: none (single only), reference_pattern (orders <= 3),
-diffusion, reference_pattern+diffusion, auto. The error is (renderer - MC) / MC of the total sun
-radiance of the centre pixel; also the MC's per-order fractions (paper's claim check).
+diffusion, reference_pattern+diffusion, discrete ordinates n = 4 and n = 8, auto. The error is
+(renderer - MC) / MC of the total sun radiance of the centre pixel; also the MC's per-order fractions (paper's claim check).
 
-Usage: OMP_NUM_THREADS=1 python experiments/ms_failure_maps.py [run|rerender|plot|tables]
-(rerender: recompute the renderer's columns against the stored MC after a renderer change)
+Usage: OMP_NUM_THREADS=1 python experiments/ms_failure_maps.py [run|rerender|rerender_auto|plot|tables]
+(rerender: recompute the renderer's columns against the stored MC after a renderer change;
+rerender_auto: auto's columns only)
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ TAUS = [0.5, 1, 2, 5, 10, 20, 50, 100]
 GS = [0.5, 0.7, 0.85, 0.95]
 ALBEDOS = [0.9, 0.99, 0.999, 0.99999]
 BASE = dict(tau=10.0, g=0.85, albedo=0.99)
-METHODS = ["none", "reference_pattern", "diffusion", "reference_pattern+diffusion", "auto"]
+METHODS = ["none", "reference_pattern", "diffusion", "reference_pattern+diffusion", "ordinates n=4", "ordinates n=8",
+           "auto"]
+SLAB_HALF_WIDTH = 3.0  # km
 
 
 def sun():
@@ -78,8 +82,9 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
     cam = camera_for(mu, phi)
     sky = ConstantSky(torch.zeros(3))
 
-    def go(m):
-        r = render(grid, med, sun(), sky, cam, RenderSettings(multiple_scattering=m, ms_downsample=ms_downsample, **kw))
+    def go(m, **extra):
+        st = RenderSettings(multiple_scattering=m, ms_downsample=ms_downsample, **kw, **extra)
+        r = render(grid, med, sun(), sky, cam, st)
         return {k: float(x[1, 1].mean()) for k, x in r.components.items() if k.startswith("sun_")}, r.info
 
     hy, _ = go("reference_pattern+diffusion")
@@ -89,6 +94,9 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
                estimated_error=ia["auto"]["estimated_error"].get(ia.get("chosen"), float("nan")))
     d, _ = go("diffusion")
     out["diff"] = d["sun_diffusion"]
+    for n in (4, 8):
+        do, _ = go("discrete_ordinates", ordinates_n=n)
+        out[f"ordinates n={n}"] = sum(do.values())
     s1, o2, o3, b = out["single"], out["o2"], out["o3"], out["beyond"]
     out["none"] = s1
     out["reference_pattern"] = s1 + o2 + o3
@@ -100,7 +108,7 @@ def renderer_values(tau, g, albedo, mu, phi, grid, ms_downsample=2, **kw):
 
 def run():
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    grid = slab_grid()
+    grid = slab_grid(half=SLAB_HALF_WIDTH)
     cases = [("tau", dict(BASE, tau=float(t))) for t in (10, 2, 50, 0.5, 1, 5, 20, 100)]
     cases += [("g", dict(BASE, g=g)) for g in (0.5, 0.95, 0.7)]
     cases += [("albedo", dict(BASE, albedo=a)) for a in (0.9, 0.99999, 0.999)]
@@ -144,7 +152,7 @@ def rerender():
     """Recompute the renderer's columns of every stored row against its stored MC (after a change
     to the renderer; the MC columns are kept: they do not depend on the renderer)."""
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    grid = slab_grid()
+    grid = slab_grid(half=SLAB_HALF_WIDTH)
     rows = list(csv.DictReader(open(CSV)))
     views = {v[0]: v for v in VIEWS}
     cache = {}
@@ -155,6 +163,7 @@ def rerender():
         r = cache.get(key) or renderer_values(tau, g, albedo, mu, phi, grid)
         cache[key] = r
         tot = float(row["mc_total"])
+        row.pop("auto_share_beyond", None)  # the first wave's auto; now auto_estimated_error
         row.update(ren_single=r["single"], ren_o2=r["o2"], ren_o3=r["o3"], ren_beyond=r["beyond"],
                    ren_diffusion=r["diff"], auto_chose=r["chosen"], auto_estimated_error=r["estimated_error"])
         for m in METHODS:
@@ -163,6 +172,25 @@ def rerender():
             row[f"err_o{o}"] = (r[k] - float(row[f"mc_o{o}"])) / float(row[f"mc_o{o}"])
         print(row["sweep"], tau, row["view"], " ".join(f"{m}={100 * row[f'err_{m}']:+.0f}%" for m in METHODS),
               flush=True)
+    write([{k: _num(v) for k, v in r.items()} for r in rows])
+
+
+def rerender_auto():
+    """Recompute only auto's columns (after a change to forward/auto.py alone)."""
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    grid = slab_grid(half=SLAB_HALF_WIDTH)
+    rows = list(csv.DictReader(open(CSV)))
+    views = {v[0]: v for v in VIEWS}
+    for row in rows:
+        tau, g, albedo = float(row["tau"]), float(row["g"]), float(row["albedo"])
+        _, mu, phi = views[row["view"]]
+        r = render(grid, Medium(tau, albedo, g, "henyey_greenstein", 0.0), sun(), ConstantSky(torch.zeros(3)),
+                   camera_for(mu, phi), RenderSettings(multiple_scattering="auto", ms_downsample=2))
+        info = r.info["auto"]
+        total = sum(float(x[1, 1].mean()) for k, x in r.components.items() if k.startswith("sun_"))
+        row.update(auto_chose=info["chosen"], auto_estimated_error=info["estimated_error"].get(info["chosen"]),
+                   err_auto=(total - float(row["mc_total"])) / float(row["mc_total"]))
+        print(row["sweep"], tau, row["view"], info["chosen"], f"{100 * row['err_auto']:+.0f}%", flush=True)
     write([{k: _num(v) for k, v in r.items()} for r in rows])
 
 
@@ -240,7 +268,7 @@ def plot():
     views = [v[0] for v in VIEWS]
     cmap = ListedColormap(["#3a923a", "#f2c12e", "#d43d2a"])
     norm = BoundaryNorm([0, 0.05, 0.2, 1e9], 3)
-    fig, axes = plt.subplots(2, len(METHODS), figsize=(15, 6.6), dpi=80)
+    fig, axes = plt.subplots(2, len(METHODS), figsize=(3 * len(METHODS), 6.6), dpi=80)
     for j, m in enumerate(METHODS):
         for k, (sweep, vals, _key) in enumerate([("tau", TAUS, "tau"), (None, None, None)]):
             ax = axes[k, j]
@@ -281,4 +309,5 @@ def plot():
 
 
 if __name__ == "__main__":
-    {"run": run, "plot": plot, "rerender": rerender, "tables": tables}[sys.argv[1] if len(sys.argv) > 1 else "run"]()
+    modes = {"run": run, "plot": plot, "rerender": rerender, "rerender_auto": rerender_auto, "tables": tables}
+    modes[sys.argv[1] if len(sys.argv) > 1 else "run"]()

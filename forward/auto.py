@@ -111,7 +111,8 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
         (settings with the chosen ``multiple_scattering`` and ``ordinates_n``, report, result) where
         the report holds ``chosen`` (a label), ``method`` and ``ordinates_n`` (the settings it
         stands for), ``tolerance``, ``met`` (bool), ``estimated_error`` and
-        ``estimated_bias`` per candidate evaluated, ``spatial_error``, ``preview``, ``seconds``,
+        ``estimated_bias`` per candidate evaluated, ``spatial_error`` (None with ``spatial_estimated``
+        False: the twice-coarser grid out of its asymptotic range), ``preview``, ``seconds``,
         ``why`` and ``not_estimated``; ``result`` is the chosen candidate's ``RenderResult`` when the
         preview was the full image and no input needs a gradient (so it need not be rendered again),
         else None.
@@ -142,8 +143,17 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
     img_c = preview("discrete_ordinates n=4", "discrete_ordinates", 4)
     cloud = cloud_pixels(results["discrete_ordinates n=4"].alpha.detach())
     limit = 2 * img_c - img_a  # the converged image: C + (C - B) + (B - A)
+    mean_c = float(img_c[cloud].mean()) if bool(cloud.any()) else 0.0
     mean_ref = float(limit[cloud].mean()) if bool(cloud.any()) else 0.0
-    spatial = relative_norm(img_b - img_a, cloud, mean_ref)
+    # the twice-coarser grid must be in the range where the error is ~ h: where the extrapolation
+    # takes away more than half of the light (optically very thick coarse cells: a tau-50 slab on 4
+    # coarse cells extrapolated to 3 % of C and auto chose single scattering, -100 % in transmission)
+    # the spatial error cannot be estimated; then C stands for the converged image, the errors are
+    # the angular part alone (lower bounds) and the tolerance is never reported as met
+    spatial_estimated = mean_ref >= 0.5 * mean_c
+    if not spatial_estimated:
+        limit, mean_ref = img_c, mean_c
+    spatial = relative_norm(img_b - img_a, cloud, mean_ref) if spatial_estimated else 0.0
     angular4 = relative_norm(img_c - img_b, cloud, mean_ref)
     errors: dict[str, float] = {}
     biases: dict[str, float] = {}
@@ -160,7 +170,7 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
             err = relative_norm(img - limit, cloud, mean_ref)
             biases[label] = round(float(img[cloud].mean()) / mean_ref - 1.0, 5) if mean_ref > 0 else 0.0
         errors[label] = round(err, 5)
-        if err <= tol:
+        if err <= tol and spatial_estimated:
             chosen = cand
             break
     met = chosen is not None
@@ -176,13 +186,18 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
     else:
         why = (f"no candidate meets tolerance {tol:g} (the best estimate is {min(errors.values()):.3f}); using {label}, the "
                f"cheapest within {UNMET_MARGIN:g} x the tolerance of it ({errors[label]:.3f})")
-        if spatial > tol:
+        if not spatial_estimated:
+            why += ("; the multiple-scattering grid's own error could not be estimated (on a grid twice as coarse the "
+                    "solve is out of its asymptotic range: the cells are optically too thick), so these are the angular "
+                    f"errors alone and whether the tolerance is met is unknown: lower render.ms_downsample (now {d})")
+        elif spatial > tol:
             why += (f"; the multiple-scattering grid's own error is estimated at {spatial:.3f}: lower render.ms_downsample "
                     f"(now {d}) for a finer grid")
     report = {
         "chosen": label, "method": method, "ordinates_n": n, "tolerance": tol, "met": met, "why": why,
         "estimated_error": errors, "estimated_bias": biases,
-        "spatial_error": round(spatial, 5), "angular_error_n4": round(angular4, 5),
+        "spatial_error": round(spatial, 5) if spatial_estimated else None, "spatial_estimated": spatial_estimated,
+        "angular_error_n4": round(angular4, 5),
         "preview": {"width": cam.width, "height": cam.height, "cloud_pixels": int(cloud.sum())},
         "preview_seconds": seconds,
         "seconds": round(time.perf_counter() - t0, 3),

@@ -259,8 +259,9 @@ def render(
 
     channels = [extinction, tau_sun]
     names = ["extinction", "tau_sun"]
-    # the discrete-ordinates source functions, (C, M, nx, ny, nz) spherical-harmonic coefficients per
-    # field: many channels, gathered channels-last per ray-march sample (forward.ordinates.evaluate_along_rays)
+    # the discrete-ordinates source functions per field: (C, M, nx, ny, nz) spherical-harmonic
+    # coefficients, gathered channels-last per ray-march sample (forward.ordinates.evaluate_along_rays),
+    # or (C, 1, nx, ny, nz) already summed towards the eye (then sampled like any other channel)
     ordinates_fields: dict[str, torch.Tensor] = {}
 
     # the ordinates' source functions are summed towards the eye on the grid where the direction to
@@ -402,7 +403,7 @@ def render(
             table = torch.cat([ordinates_fields[n] for n in do_names], 0)  # (C, M, nx, ny, nz)
             table = table.flatten(2).permute(2, 0, 1)  # (V, C, M), channels-last
             corners, corner_weights = trilinear_corners(spec, samples.points)
-            Y_rays = real_spherical_harmonics(settings.ordinates_n - 1, -directions.detach())
+            Y_rays = real_spherical_harmonics(settings.ordinates_n - 1, -directions)
             j_all = evaluate_along_rays(table, corners, corner_weights, Y_rays[samples.ray_index])  # (S, C)
         do_sources = []
         start = 0

@@ -82,8 +82,24 @@ def test_unmet_tolerance_is_reported_with_the_reason():
     ok = [lab for lab in order if est[lab] <= min(est.values()) + 0.25 * 0.02]
     assert rep["chosen"] == ok[0], rep
     assert "tolerance 0.02" in rep["why"]
-    if rep["spatial_error"] > 0.02:
+    if rep["spatial_error"] is None or rep["spatial_error"] > 0.02:
         assert "render.ms_downsample" in rep["why"]
+
+
+def test_auto_does_not_trust_an_extrapolation_out_of_its_range():
+    """A tau-50 slab seen from below (T60 of the failure maps): on a grid twice as coarse the cells
+    are 12.5 optical depths thick and the n = 2 image is far too bright, so 2C - A extrapolated to 3 %
+    of C and auto once chose single scattering (-100 %: all the transmitted light is multiply
+    scattered). Now it reports the spatial error as not estimated, never claims the tolerance, and
+    keeps an ordinates solve."""
+    med = Medium(50.0, 0.99, 0.85, "henyey_greenstein", 0.0)
+    out = render(slab_grid(nz=16, half=1.5), med, _SUN, ConstantSky(torch.zeros(3)), _camera(-1.0, 0.0),
+                 RenderSettings(multiple_scattering="auto"))
+    rep = out.info["auto"]
+    assert rep["spatial_estimated"] is False and rep["spatial_error"] is None and not rep["met"], rep
+    assert rep["chosen"].startswith("discrete_ordinates"), rep
+    assert rep["estimated_error"]["none"] > 0.9
+    assert "could not be estimated" in rep["why"] and "render.ms_downsample" in rep["why"]
 
 
 def test_auto_image_is_the_chosen_methods_image():
