@@ -16,7 +16,10 @@ class PinholeCamera:
     """Pinhole camera (positions in km, field of view in degrees, size in pixels).
 
     ``position``, ``look_at`` and ``up`` are (3,) tensors; the rays are differentiable in
-    ``position`` and ``look_at`` (a tensor with ``requires_grad`` there gives camera gradients)."""
+    ``position`` and ``look_at`` (a tensor with ``requires_grad`` there gives camera gradients).
+    The rendered image is not exactly: ``forward.render`` samples each ray at discrete steps from
+    its entry into the grid, so a float64 gradcheck of a render in the camera position fails even
+    for single scattering; do not fit the camera by gradients without checking."""
 
     position: Vector3
     look_at: Vector3
