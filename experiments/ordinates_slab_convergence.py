@@ -24,8 +24,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "experiments"))
 
-from forward.camera import PinholeCamera  # noqa: E402
+from ordinates_slabs import slab_view_camera  # noqa: E402
+
 from forward.grid import slab_grid  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
@@ -54,11 +56,7 @@ def main() -> None:
             row = dict(phase=phase, g=g, tau=tau, vertical_cells=nz, ms_downsample=ds, ms_cell_optical_depth=tau / nz * ds,
                        ordinates_n=n)
             for (vz, refl), r in zip(VIEWS, ref, strict=True):
-                v = math.radians(vz)
-                target = torch.tensor([0.0, 0.0, 0.5], dtype=D)
-                d = torch.tensor([math.sin(v), 0.0, (1 if refl else -1) * math.cos(v)], dtype=D)
-                up = torch.tensor([0.0, 1.0, 0.0], dtype=D) if vz == 0 else torch.tensor([0.0, 0.0, 1.0], dtype=D)
-                cam = PinholeCamera(target + 4.0 * d, target, up, 2.0, 3, 3)
+                cam = slab_view_camera(vz, 1, refl)
                 st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=n, ms_downsample=ds)
                 res = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam, st)
                 single = float(res.components["sun_single"][1, 1, 0])

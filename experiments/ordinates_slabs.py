@@ -49,6 +49,17 @@ def _solve_once(original, cache: dict):
     return cached
 
 
+def slab_view_camera(view_zenith_deg: float, side: int, reflected: bool) -> PinholeCamera:
+    """A 3 x 3 px camera 4 km from the slab's centre seeing the light that leaves it at
+    ``view_zenith_deg`` from the zenith (reflected) or the nadir (transmitted), on the sun's side
+    (``side`` = +1, the sun in the x-z plane at +x) or the far side (-1)."""
+    v = math.radians(view_zenith_deg)
+    target = torch.tensor([0.0, 0.0, 0.5], dtype=D)
+    d = torch.tensor([side * math.sin(v), 0.0, (1 if reflected else -1) * math.cos(v)], dtype=D)
+    up = torch.tensor([0.0, 1.0, 0.0], dtype=D) if view_zenith_deg == 0 else torch.tensor([0.0, 0.0, 1.0], dtype=D)
+    return PinholeCamera(target + 4.0 * d, target, up, 2.0, 3, 3)
+
+
 def main() -> None:
     torch.set_num_threads(1)
     rows = []
@@ -70,11 +81,7 @@ def main() -> None:
                 orders.higher_order_source = _solve_once(original, cache)
                 try:
                     for (vz, side, refl), r in zip(views, ref, strict=True):
-                        v = math.radians(vz)
-                        target = torch.tensor([0.0, 0.0, 0.5], dtype=D)
-                        d = torch.tensor([side * math.sin(v), 0.0, (1 if refl else -1) * math.cos(v)], dtype=D)
-                        up = torch.tensor([0.0, 1.0, 0.0], dtype=D) if vz == 0 else torch.tensor([0.0, 0.0, 1.0], dtype=D)
-                        cam = PinholeCamera(target + 4.0 * d, target, up, 2.0, 3, 3)
+                        cam = slab_view_camera(vz, side, refl)
                         st = RenderSettings(multiple_scattering=method, ordinates_n=max(n, 2))
                         res = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam, st)
                         single = float(res.components["sun_single"][1, 1, 0])

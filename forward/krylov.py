@@ -114,8 +114,9 @@ class _ImplicitSolve(torch.autograd.Function):
     """x = (I - T)^-1 b for T(x, *params) linear in x; backward by the adjoint solve
     lambda = (I - T^T)^-1 g, grad_b = lambda, grad_params = (dT/dparams)^T lambda.
 
-    First derivatives (``create_graph`` off): T^T comes from one retained autograd graph of T, and
-    the adjoint is a plain GMRES solve. Second derivatives (``create_graph`` on: gradgradcheck, a
+    First derivatives (``create_graph`` off): T^T is the caller's own transpose where one is given
+    (``implicit_linear_solve(..., transpose=...)``), else one retained autograd graph of T walked in
+    every iteration, and the adjoint is a plain GMRES solve. Second derivatives (``create_graph`` on: gradgradcheck, a
     JVP by the double-VJP trick): the adjoint is solved through this same Function with the
     operator v -> T^T v (a VJP of T at x = 0, exact since T is linear in x), so lambda is itself
     differentiable in g and the params, and (dT/dparams)^T lambda is taken with ``create_graph``."""
