@@ -146,11 +146,13 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
     mean_c = float(img_c[cloud].mean()) if bool(cloud.any()) else 0.0
     mean_ref = float(limit[cloud].mean()) if bool(cloud.any()) else 0.0
     # the twice-coarser grid must be in the range where the error is ~ h: where the extrapolation
-    # moves the mean by more than half of C (optically very thick coarse cells: a tau-50 slab on 4
+    # takes away more than half of the light (optically very thick coarse cells: a tau-50 slab on 4
     # coarse cells extrapolated to 3 % of C and auto chose single scattering, -100 % in transmission)
     # the spatial error cannot be estimated; then C stands for the converged image, the errors are
-    # the angular part alone (lower bounds) and the tolerance is never reported as met
-    spatial_estimated = abs(mean_ref - mean_c) <= 0.5 * mean_c
+    # the angular part alone (lower bounds) and the tolerance is never reported as met. One-sided on
+    # purpose: a two-sided test (|L - C| > C / 2) was tried and made tau-2 slab transmission (T60,
+    # where the extrapolation brightens) take the diffusion, -36 % against the MC, instead of n = 8, -16 %
+    spatial_estimated = mean_ref >= 0.5 * mean_c
     if not spatial_estimated:
         limit, mean_ref = img_c, mean_c
     spatial = relative_norm(img_b - img_a, cloud, mean_ref) if spatial_estimated else 0.0
