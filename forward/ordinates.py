@@ -151,6 +151,17 @@ def delta_m_scaling(medium, albedo, n: int, dtype=torch.float64, device=None) ->
     return DeltaM(factor, (1 - f) * albedo / factor, chi_s, f)
 
 
+def kept_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
+    """The part of the phase function that the delta-M scaled problem keeps, (1 - f) p'(cos) =
+    sum_{l < n} (2 l + 1) / (4 pi) (chi_l - f) P_l(cos) (sr^-1, same shape as ``cos_theta``); the
+    rest, p - (1 - f) p', is the forward peak that the scaling moves into the unscattered beam."""
+    L = dm.chi.shape[0] - 1
+    lvec = torch.arange(L + 1, dtype=dm.chi.dtype, device=dm.chi.device)
+    coeff = (2 * lvec + 1) / (4 * math.pi) * (1 - dm.f) * dm.chi  # (L + 1,)
+    Pl = legendre_polynomials(L, cos_theta.to(dm.chi.dtype))  # (L + 1, ...)
+    return (coeff.reshape(-1, *([1] * cos_theta.dim())) * Pl).sum(0).to(cos_theta.dtype)
+
+
 # ---------------------------------------------------------------------------------------------
 # the sweep
 

@@ -360,7 +360,34 @@ def render(
         info["first_order"] = fo_info
     else:
         dtau, sun_factor = sigma * samples.length, torch.exp(-values[:, 1].clamp_min(0.0))
-    single = albedo * phase * sun_factor  # per unit irradiance
+    # with the discrete ordinates the first order follows Nakajima and Tanaka's TMS (as DISORT does):
+    # the scaled solve's orders >= 2 start from the scaled first order, so the paths whose other
+    # scatterings all fall in the truncated forward peak belong to the first order: the phase
+    # function is attenuated with the scaled optical depths (sun and camera), except for its forward
+    # peak, which the scaling moves into the unscattered beam: that part keeps the true depths (the
+    # whole p with scaled depths, full TMS, measured +200 % looking at the sun through a tau-10 slab
+    # at n = 4). The peak is p - (1 - f) p' (``forward.ordinates.kept_phase``) clamped to [0, p], in
+    # the forward hemisphere, ramped in from cos = 0 to 0.5 (the truncated series p' rings at large
+    # angles, where p is no peak). Without this the ordinates were 8 % too dark on the cumulus at
+    # n = 4 (Mitsuba, docs/multiple-scattering.md).
+    tms = settings.multiple_scattering == "discrete_ordinates"
+    scale = torch.ones((), dtype=dtype, device=device)
+    kept = torch.zeros_like(phase)
+    if tms:
+        from forward.ordinates import delta_m_scaling, kept_phase
+
+        dm = delta_m_scaling(medium, medium.albedo, settings.ordinates_n, device=device)
+        scale = dm.factor.to(dtype)
+        peak = torch.minimum((phase - kept_phase(dm, cos_sun)).clamp_min(0.0), phase) * (2 * cos_sun).clamp(0.0, 1.0)
+        kept = phase - peak
+        if settings.first_order == "exact":
+            _, scaled_sun_factor, _ = exact_single_scattering(samples, origins, directions, scale * extinction,
+                                                              scale * tau_sun, spec, sun_dir, scale * sigma,
+                                                              settings.sun_near_voxels)
+        else:
+            scaled_sun_factor = torch.exp(-scale * values[:, 1].clamp_min(0.0))
+        kept_single = albedo * kept * scaled_sun_factor / scale  # composited with sigma' = scale x sigma
+    single = albedo * (phase - kept) * sun_factor  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
     sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_") and n != "sun_ordinates"))
@@ -394,9 +421,9 @@ def render(
         # the discrete-ordinates orders belong to the delta-M scaled medium: composited with
         # sigma' = factor x sigma (forward/ordinates.py), sun and sky in one pass
         from forward.grid import trilinear_corners
-        from forward.ordinates import delta_m_scaling, evaluate_along_rays, real_spherical_harmonics
+        from forward.ordinates import evaluate_along_rays, real_spherical_harmonics
 
-        factor = delta_m_scaling(medium, medium.albedo, settings.ordinates_n).factor.to(dtype)
+        factor = scale
         if towards_eye:  # already summed towards the eye: sampled with the other channels
             j_all = torch.cat([values[:, [k for k, m in enumerate(names) if m == n]] for n in do_names], 1)
         else:  # harmonics per ray (-ray_dir: the light travelling to the eye), gathered per sample
@@ -412,8 +439,12 @@ def render(
             start += ordinates_fields[name].shape[0]
             j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)  # the sky's shapes into RGB
             do_sources.append(j.clamp_min(0.0))
+        scaled_names = list(do_names)
+        if tms:
+            do_sources.append(kept_single[:, None] * irradiance)
+            scaled_names.append("sun_single_kept")
         rad_do, t_scaled, _ = composite(samples, factor * dtau, torch.cat(do_sources, 1))
-        for i, name in enumerate(do_names):
+        for i, name in enumerate(scaled_names):
             scaled_parts[name] = rad_do[:, 3 * i : 3 * i + 3]
         if "sky_ordinates" in ordinates_fields:
             # delta-M keeps the forward-peak-scattered sky light in the transmitted beam: the sky
@@ -426,6 +457,8 @@ def render(
     H, W = camera.height, camera.width
     components = {name: radiance_parts[:, 3 * i : 3 * i + 3].reshape(H, W, 3) for i, name in enumerate(comp_names)}
     components.update({name: v.reshape(H, W, 3) for name, v in scaled_parts.items()})
+    if "sun_single_kept" in components:  # one first order (TMS, above)
+        components["sun_single"] = components["sun_single"] + components.pop("sun_single_kept")
     if n_sky_t:  # sum_l I_l(ray) x (the ray's composited transmittance towards element l)
         composited_t = radiance_parts[:, 3 * len(comp_names):]  # (R, K)
         sky_first = torch.einsum("rk,rkc->rc", composited_t, sky_intensity)

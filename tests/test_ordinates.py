@@ -3,6 +3,8 @@ of a beam, energy conservation), the adjoint solve, and the orders >= 2 of slabs
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -359,3 +361,22 @@ def test_summing_towards_the_eye_on_the_grid_equals_the_per_sample_harmonics(mon
     eye = torch.tensor([0.1, -2.0, 0.2], dtype=D)
     inputs = (torch.tensor(6.0, dtype=D, requires_grad=True), torch.tensor(0.6, dtype=D, requires_grad=True))
     assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+
+
+@pytest.mark.parametrize("model, g", [("henyey_greenstein", 0.85), ("cornette_shanks", 0.8), ("henyey_greenstein", 0.0)])
+def test_kept_phase_integrates_to_one_minus_f(model, g):
+    """(1 - f) p' has the moments chi_l - f (l < n): over the sphere it integrates to 1 - f, its first
+    moment is chi_1 - f; isotropic scattering keeps all of it."""
+    from forward.lights import Medium
+    from forward.ordinates import delta_m_scaling, kept_phase, phase_moments
+    from forward.phase import phase_function
+
+    medium = Medium(torch.tensor(10.0, dtype=torch.float64), 0.99, g, model, 0.0)
+    dm = delta_m_scaling(medium, 0.99, 4)
+    mu, w = (torch.tensor(x, dtype=torch.float64) for x in np.polynomial.legendre.leggauss(64))
+    kept = kept_phase(dm, mu)
+    assert float(2 * math.pi * (kept * w).sum()) == pytest.approx(1 - float(dm.f), abs=1e-10)
+    chi = phase_moments(medium, 4)
+    assert float(2 * math.pi * (kept * mu * w).sum()) == pytest.approx(float(chi[1] - dm.f), abs=1e-10)
+    if g == 0.0:
+        assert torch.allclose(kept, phase_function(mu, 0.0, model, 0.0))

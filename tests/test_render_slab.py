@@ -128,3 +128,44 @@ def test_single_scattering_exact_in_thick_cubic_voxels(sun_zenith, view_zenith):
     grid, medium, tau = thick_slab(16, 2.0, cubic=True)
     assert _slab_error(grid, medium, tau, sun_zenith, view_zenith, True, "exact") < 0.01
     assert _slab_error(grid, medium, tau, sun_zenith, view_zenith, True, "midpoint") > 0.10
+
+
+@pytest.mark.parametrize("sun_zenith, view_zenith, reflect", [(0.0, 20.0, True), (60.0, 50.0, True),
+                                                              (0.0, 20.0, False), (60.0, 50.0, False)])
+def test_ordinates_first_order_is_the_tms_single_scattering(sun_zenith, view_zenith, reflect):
+    """With the discrete ordinates the first order is the TMS one (forward/render.py): the part of p
+    that the delta-M scaled problem keeps is attenuated with the scaled optical depths c tau, the
+    forward peak with the true ones. On a slab both are the analytic single scattering, the first at
+    c tau divided by c. (With the true depths throughout, the first order of the scaled solve's
+    paths through the peak is lost: 18 % here in reflection.)"""
+    from forward.ordinates import delta_m_scaling, kept_phase
+
+    tau, n = 1.0, 4
+    grid, medium = slab_scene(tau)
+    sz = math.radians(sun_zenith)
+    sun_dir = torch.tensor([math.sin(sz), 0.0, math.cos(sz)], dtype=torch.float64)
+    vz = math.radians(view_zenith)
+    target = torch.tensor([0.0, 0.0, 0.5 * THICK], dtype=torch.float64)
+    side = 1.0 if reflect else -1.0
+    # reflection seen from the sun's side (back-scattering), transmission from the far side (the peak)
+    pos = target + 3.0 * torch.tensor([side * math.sin(vz), 0.0, side * math.cos(vz)], dtype=torch.float64)
+    cam = PinholeCamera(pos, target, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), 12.0, 9, 9)
+    res = render(grid, medium, Sun(sun_dir, torch.ones(3, dtype=torch.float64)),
+                 ConstantSky(torch.zeros(3, dtype=torch.float64)), cam,
+                 RenderSettings(step_voxels=0.25, multiple_scattering="discrete_ordinates", ordinates_n=n))
+    _, d = cam.generate_rays()
+    mu = -side * d[..., 2]
+    mu0 = torch.tensor(math.cos(sz), dtype=torch.float64)
+    cos_theta = (d * sun_dir).sum(-1)
+    p = phase_function(cos_theta, 0.7, "henyey_greenstein", 0.0)
+    dm = delta_m_scaling(medium, 0.9, n)
+    c = float(dm.factor)
+    peak = torch.minimum((p - kept_phase(dm, cos_theta)).clamp_min(0.0), p) * (2 * cos_theta).clamp(0.0, 1.0)
+    kept = p - peak
+    assert (float(peak.max()) > 0.1 * float(p.max())) == (not reflect)  # the peak matters in transmission only
+    expected = analytic(tau, 0.9, peak, mu0, mu, reflect) + analytic(c * tau, 0.9, kept, mu0, mu, reflect) / c
+    unscaled = analytic(tau, 0.9, p, mu0, mu, reflect)
+    got = res.components["sun_single"][..., 0]
+    inner = (slice(2, 7), slice(2, 7))
+    assert float(((got - expected).abs() / expected)[inner].max()) < 0.01
+    assert float(((got - unscaled).abs() / unscaled)[inner].min()) > 0.03  # the scaling changes it
