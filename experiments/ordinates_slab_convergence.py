@@ -6,7 +6,9 @@ Slab 1 km thick (``forward.grid.slab_grid``), 6 km wide on 24 x 24 columns (late
 the slab is horizontally uniform, so only the vertical resolution is refined; a slab twice as wide
 changed T0 by 0.6 points), albedo 0.99, sun overhead; isotropic scattering (no delta-M) and HG
 g = 0.85; views R0, T0 and R70 on the sun's side. DISORT: PythonicDISORT, 128 streams
-(tests/test_montecarlo.py's helper). Errors are of the orders >= 2 (total minus the exact first order).
+(tests/test_montecarlo.py's helper). Errors are of the orders >= 2 (total minus the true first
+order, rendered with multiple_scattering = "none": the ordinates' own first order is the TMS one,
+which holds part of the true orders >= 2) and of the total.
 
     python experiments/ordinates_slab_convergence.py   # -> docs/data/ordinates_slab_convergence.csv (2 threads)
 """
@@ -59,9 +61,13 @@ def main() -> None:
                 cam = slab_view_camera(vz, 1, refl)
                 st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=n, ms_downsample=ds)
                 res = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam, st)
-                single = float(res.components["sun_single"][1, 1, 0])
+                first = render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), cam,
+                               RenderSettings(ms_downsample=ds))
+                single = float(first.components["sun_single"][1, 1, 0])
                 total = float(res.radiance[1, 1, 0])
-                row[f"{'R' if refl else 'T'}{vz:.0f}_ms_error"] = round((total - single) / (r - single) - 1, 4)
+                view = f"{'R' if refl else 'T'}{vz:.0f}"
+                row[f"{view}_ms_error"] = round((total - single) / (r - single) - 1, 4)
+                row[f"{view}_total_error"] = round(total / r - 1, 4)
             row["seconds"] = round(time.perf_counter() - t0, 1)
             rows.append(row)
             print(row, flush=True)

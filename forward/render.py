@@ -47,7 +47,10 @@ class RenderSettings:
         fov 30, docs/sky.md).
     max_orders / pattern options are read by ``forward.orders``.
     first_order: "exact" (default; forward/first_order.py: exact in optically thick voxels) or
-        "midpoint" (the plain march, faster, 11-85 % low at sigma h 0.5-4 per voxel).
+        "midpoint" (the plain march, faster, 11-85 % low at sigma h 0.5-4 per voxel). With
+        multiple_scattering = "discrete_ordinates" the first order is the TMS one (the delta-M
+        scaled optical depths except for the forward peak, see render()), so components["sun_single"]
+        is then the scaled problem's first order, not the plain single scattering ("none" gives that).
     sun_near_voxels: first_order = exact: voxel edges of each sun path integrated exactly.
     ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates" (experimental,
         forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
