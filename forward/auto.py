@@ -27,8 +27,10 @@ errors ~ 1/n in angle and ~ h in space (first-order upwind sweeps),
 
 where |X| = sqrt(mean over cloud pixels X^2) / mean(L) (all colours; cloud: alpha > 0.5). For
 n >= 6 the error is predicted, not rendered. Measured against Mitsuba on the cumulus (sun; sun + sky;
-docs/multiple-scattering.md) the estimate ranks the candidates right but is up to 34 % low, most at
-n = 4: from n = 2 to 4 the ordinates converge more slowly than 1/n. ``auto`` takes the first candidate in cost order with
+docs/multiple-scattering.md) the estimate ranks the candidates right and, since the TMS first order,
+is 1.7-3.1x the measured error of the ordinates (conservative: they converge faster than 1/n there;
+a 1/n^2 law fits the cumulus but is below the ordinates' own error on most single slab views, so it
+was not adopted). ``auto`` takes the first candidate in cost order with
 e <= tolerance; when none does, the cheapest candidate within a quarter of the tolerance of the best
 estimate (where the grid's own error dominates, more directions buy nearly nothing), reported as not
 meeting it (and, when the spatial error alone is above the tolerance, the report says to lower
