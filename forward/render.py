@@ -442,7 +442,7 @@ def render(
             start += ordinates_fields[name].shape[0]
             j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)  # the sky's shapes into RGB
             do_sources.append(j.clamp_min(0.0))
-        scaled_names = list(do_names)
+        scaled_names: list[str] = list(do_names)
         if tms:
             do_sources.append(kept_single[:, None] * irradiance)
             scaled_names.append("sun_single_kept")

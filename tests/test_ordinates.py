@@ -4,7 +4,6 @@ of a beam, energy conservation), the adjoint solve, and the orders >= 2 of slabs
 import math
 
 import numpy as np
-
 import pytest
 import torch
 
