@@ -374,23 +374,24 @@ def render(
     # angles, where p is no peak). Without this the ordinates were 8 % too dark on the cumulus at
     # n = 4 (Mitsuba, docs/multiple-scattering.md).
     tms = settings.multiple_scattering == "discrete_ordinates"
-    scale = torch.ones((), dtype=dtype, device=device)
-    kept = torch.zeros_like(phase)
+    single_phase = phase
     if tms:
         from forward.ordinates import delta_m_scaling, kept_phase
 
         dm = delta_m_scaling(medium, medium.albedo, settings.ordinates_n, device=device)
         scale = dm.factor.to(dtype)
         peak = torch.minimum((phase - kept_phase(dm, cos_sun)).clamp_min(0.0), phase) * (2 * cos_sun).clamp(0.0, 1.0)
-        kept = phase - peak
         if settings.first_order == "exact":
-            _, scaled_sun_factor, _ = exact_single_scattering(samples, origins, directions, scale * extinction,
-                                                              scale * tau_sun, spec, sun_dir, scale * sigma,
-                                                              settings.sun_near_voxels)
+            # the scaled pass's own segment optical thicknesses composite everything of the scaled
+            # medium (its refinement of thick segments differs from the unscaled pass's on ~1 % of them)
+            dtau_scaled, scaled_sun_factor, _ = exact_single_scattering(samples, origins, directions, scale * extinction,
+                                                                        scale * tau_sun, spec, sun_dir, scale * sigma,
+                                                                        settings.sun_near_voxels)
         else:
-            scaled_sun_factor = torch.exp(-scale * values[:, 1].clamp_min(0.0))
-        kept_single = albedo * kept * scaled_sun_factor / scale  # composited with sigma' = scale x sigma
-    single = albedo * (phase - kept) * sun_factor  # per unit irradiance
+            dtau_scaled, scaled_sun_factor = scale * dtau, torch.exp(-scale * values[:, 1].clamp_min(0.0))
+        kept_single = albedo * (phase - peak) * scaled_sun_factor / scale  # composited with sigma' = scale x sigma
+        single_phase = peak
+    single = albedo * single_phase * sun_factor  # per unit irradiance
     sources = [single[:, None] * irradiance]
     comp_names = ["sun_single"]
     sun_names = list(dict.fromkeys(n for n in names if n.startswith("sun_") and n != "sun_ordinates"))
@@ -422,11 +423,10 @@ def render(
     do_names = [n for n in ("sun_ordinates", "sky_ordinates") if n in ordinates_fields]
     if do_names:
         # the discrete-ordinates orders belong to the delta-M scaled medium: composited with
-        # sigma' = factor x sigma (forward/ordinates.py), sun and sky in one pass
+        # sigma' = scale x sigma (forward/ordinates.py), sun and sky in one pass
         from forward.grid import trilinear_corners
         from forward.ordinates import evaluate_along_rays, real_spherical_harmonics
 
-        factor = scale
         if towards_eye:  # already summed towards the eye: sampled with the other channels
             j_all = torch.cat([values[:, [k for k, m in enumerate(names) if m == n]] for n in do_names], 1)
         else:  # harmonics per ray (-ray_dir: the light travelling to the eye), gathered per sample
@@ -442,11 +442,9 @@ def render(
             start += ordinates_fields[name].shape[0]
             j = j * irradiance if name == "sun_ordinates" else j @ sky_colours.to(j)  # the sky's shapes into RGB
             do_sources.append(j.clamp_min(0.0))
-        scaled_names: list[str] = list(do_names)
-        if tms:
-            do_sources.append(kept_single[:, None] * irradiance)
-            scaled_names.append("sun_single_kept")
-        rad_do, t_scaled, _ = composite(samples, factor * dtau, torch.cat(do_sources, 1))
+        do_sources.append(kept_single[:, None] * irradiance)  # the first order's scaled part (TMS, above)
+        scaled_names = [*do_names, "sun_single_kept"]
+        rad_do, t_scaled, _ = composite(samples, dtau_scaled, torch.cat(do_sources, 1))
         for i, name in enumerate(scaled_names):
             scaled_parts[name] = rad_do[:, 3 * i : 3 * i + 3]
         if "sky_ordinates" in ordinates_fields:

@@ -150,25 +150,25 @@ def test_tolerance_is_validated():
         dataclasses.replace(RenderSettings(), tolerance=1.5)
 
 
-
 @pytest.mark.parametrize("mu, phi", [(0.866, math.pi), (0.5, 0.0), (-0.5, 0.0)])
 def test_angular_error_estimate_is_conservative_on_a_slab(mu, phi):
-    """The estimate's angular law e_a(n) = (4 / n) |C - B| (forward/auto.py) against the ordinates'
-    own convergence on a tau-5 slab (16 cells; reflection at 150 deg, transmission towards and away
-    from the sun's side): the estimated n = 4 error is not below |C - R|, R the same grid at n = 10
-    (measured 2026-12-21 with the TMS first order: 6.1 / 27.6 / 25.0 % against 3.4 / 3.6 / 16.0 %).
-    A 1/n^2 law, which matches the cumulus against Mitsuba at n >= 4, was below it in 6 of 9 slab
-    views (tau 2, 5, 10) and was not adopted."""
+    """auto's own angular estimate at n = 4 (the report's ``angular_error_n4``, from the law
+    e_a(n) = (4 / n) |C - B| in forward/auto.py) against the ordinates' own convergence on a tau-5
+    slab (16 cells; reflected 30 deg from the zenith on the sun's side and 60 deg on the far side,
+    transmitted 60 deg from the nadir on the far side): not below |C - R|, R the same grid at n = 10 (measured 2026-12-21 with the
+    TMS first order: 6.1 / 27.6 / 25.0 % against 3.4 / 3.6 / 16.0 %). A 1/n^2 law, which matches the
+    cumulus against Mitsuba at n >= 4, was below it in 6 of 9 slab views (tau 2, 5, 10) and was not
+    adopted."""
     med = Medium(5.0, 0.99, 0.85, "henyey_greenstein", 0.0)
     grid = slab_grid(nz=16, half=1.5)
     cam = _camera(mu, phi, pixels=3)
+    sky = ConstantSky(torch.zeros(3))
 
     def img(n):
         st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=n)
-        return render(grid, med, _SUN, ConstantSky(torch.zeros(3)), cam, st).radiance.detach().double()
+        return render(grid, med, _SUN, sky, cam, st).radiance.detach().double()
 
-    b, c, r = img(2), img(4), img(10)
-    cloud = torch.ones(b.shape[:2], dtype=torch.bool)
-    estimated = relative_norm(c - b, cloud, float(r.mean())) * 4.0 / 4
-    measured = relative_norm(c - r, cloud, float(r.mean()))
-    assert estimated >= measured, (estimated, measured)
+    rep = render(grid, med, _SUN, sky, cam, RenderSettings(multiple_scattering="auto")).info["auto"]
+    c, r = img(4), img(10)
+    measured = relative_norm(c - r, torch.ones(c.shape[:2], dtype=torch.bool), float(r.mean()))
+    assert rep["angular_error_n4"] >= measured, (rep["angular_error_n4"], measured)
