@@ -7,9 +7,45 @@ T's own transpose where the caller gives one (first derivatives), or from autogr
 
 from __future__ import annotations
 
+import contextlib
 import math
+from contextvars import ContextVar
 
 import torch
+
+# last solutions by key, shape and dtype while a ``warm_starts()`` block is active (else None)
+_WARM: ContextVar[dict | None] = ContextVar("cloudfit_warm_starts", default=None)
+
+
+@contextlib.contextmanager
+def warm_starts():
+    """Within this block, every ``implicit_linear_solve(..., warm_key=K)`` starts its GMRES solve
+    (and its adjoint's) from the last solution of the same key, shape and dtype: a fit's successive
+    renders change the cloud a little, so the source iteration needs fewer products. The answers
+    differ from a cold start by at most the solve's tolerance; call ``clear_warm_starts()`` where a
+    run must be repeatable from that point (the fitter does at every checkpoint, so a resumed fit
+    repeats the uninterrupted one exactly)."""
+    token = _WARM.set({})
+    try:
+        yield
+    finally:
+        _WARM.reset(token)
+
+
+def clear_warm_starts() -> None:
+    """Forget the solutions kept by the active ``warm_starts()`` block (a no-op outside one)."""
+    cache = _WARM.get()
+    if cache is not None:
+        cache.clear()
+
+
+def _warm_entry(options: dict, role: str, b: torch.Tensor):
+    key = options.get("_warm_key")
+    cache = _WARM.get()
+    if key is None or cache is None:
+        return None, None
+    k = (key, role, tuple(b.shape), b.dtype, str(b.device))
+    return cache, k
 
 
 class _KrylovBasis:
@@ -48,9 +84,15 @@ class _KrylovBasis:
         return out
 
 
-def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_iter: int = 300):
+def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_iter: int = 300,
+          x0: torch.Tensor | None = None):
     """Restarted GMRES for A x = b (flat tensors; matvec(x) = A x). Returns (x, info) with
-    info = dict(iterations, relative_residual, converged).
+    info = dict(iterations, relative_residual, converged, warm).
+
+    ``x0``: an initial guess (a warm start), used when its residual is below |b| (else the solve
+    starts from 0, as without one). Products: one per Krylov iteration, one per restart and one
+    for a warm start's first residual; a cold start's first residual is b itself, and the
+    reported residual is GMRES's own least-squares estimate (no product to re-check it).
 
     Orthogonalisation: classical Gram-Schmidt done twice (CGS2, "twice is enough": as stable as
     modified Gram-Schmidt and made of two matrix-vector products per pass instead of 2 k vector
@@ -59,11 +101,18 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
     x = torch.zeros_like(b)
     bnorm = float(b.norm())
     if bnorm == 0.0:
-        return x, dict(iterations=0, relative_residual=0.0, converged=True)
+        return x, dict(iterations=0, relative_residual=0.0, converged=True, warm=False)
     total = 0
     rel = 1.0
+    r: torch.Tensor | None = b  # the residual of x = 0
+    warm = False
+    if x0 is not None and bool(torch.isfinite(x0).all()):
+        r0 = b - matvec(x0)
+        if float(r0.norm()) < bnorm:
+            x, r, warm = x0.clone(), r0, True
     while total < max_iter:
-        r = b - matvec(x)
+        if r is None:
+            r = b - matvec(x)
         beta = float(r.norm())
         rel = beta / bnorm
         if rel <= tol:
@@ -77,6 +126,7 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
         cs = torch.zeros(m, dtype=torch.float64)
         sn = torch.zeros(m, dtype=torch.float64)
         k_used = 0
+        r = None  # a restart recomputes it
         for k in range(m):
             w = matvec(V[k])
             for _ in range(2):
@@ -106,8 +156,7 @@ def gmres(matvec, b: torch.Tensor, tol: float = 1e-4, restart: int = 30, max_ite
             x = x + y[j].to(x.dtype) * V[j]
         if rel <= tol:
             break
-    final = float((b - matvec(x)).norm()) / bnorm
-    return x, dict(iterations=total, relative_residual=final, converged=final <= 10 * tol)
+    return x, dict(iterations=total, relative_residual=rel, converged=rel <= 10 * tol, warm=warm)
 
 
 class _ImplicitSolve(torch.autograd.Function):
@@ -125,8 +174,12 @@ class _ImplicitSolve(torch.autograd.Function):
     def forward(ctx, b, T, options, *params):
         shape = b.shape
         solver_options = {k: v for k, v in options.items() if not k.startswith("_")}
+        cache, key = _warm_entry(options, "solution", b)
         with torch.no_grad():
-            x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **solver_options)
+            x, info = gmres(lambda v: v - T(v.reshape(shape), *params).reshape(-1), b.reshape(-1), **solver_options,
+                            x0=cache.get(key) if cache is not None else None)
+        if cache is not None:
+            cache[key] = x.detach()
         ctx.T, ctx.options, ctx.shape = T, options, shape
         out = x.reshape(shape)
         ctx.save_for_backward(out, *params)  # the output itself: in a double backward x carries its graph
@@ -155,7 +208,11 @@ class _ImplicitSolve(torch.autograd.Function):
                 (gv,) = torch.autograd.grad(y, xd, v.reshape(shape), retain_graph=True)
                 return gv.reshape(-1)
 
-            lam, _ = gmres(lambda v: v - transpose(v), grad_x.reshape(-1).contiguous(), **opts)
+            cache, key = _warm_entry(ctx.options, "adjoint", grad_x)
+            lam, _ = gmres(lambda v: v - transpose(v), grad_x.reshape(-1).contiguous(), **opts,
+                           x0=cache.get(key) if cache is not None else None)
+            if cache is not None:
+                cache[key] = lam.detach()
             lam = lam.reshape(shape)
             wanted = [p for p in pd if p.requires_grad]
             grads = torch.autograd.grad(y, wanted, lam, allow_unused=True) if wanted and y is not None else []
@@ -184,8 +241,12 @@ class _ImplicitSolve(torch.autograd.Function):
         return (lam, None, None, *out)
 
 
-def implicit_linear_solve(T, b: torch.Tensor, params: tuple, transpose=None, **options) -> tuple[torch.Tensor, dict]:
+def implicit_linear_solve(T, b: torch.Tensor, params: tuple, transpose=None, warm_key: str | None = None,
+                          **options) -> tuple[torch.Tensor, dict]:
     """Solve x = T(x, *params) + b (GMRES), differentiable in b and params by the adjoint.
+
+    ``warm_key``: inside a ``warm_starts()`` block, start from the last solution of this key (and the
+    adjoint from the last adjoint), see there.
 
     ``transpose(v, *params)``, when given, is T's exact transpose in x (T^T v); the adjoint solve
     then uses it instead of walking a retained autograd graph of T in every iteration (first
@@ -193,5 +254,7 @@ def implicit_linear_solve(T, b: torch.Tensor, params: tuple, transpose=None, **o
     opts = dict(options)
     if transpose is not None:
         opts["_transpose"] = transpose
+    if warm_key is not None:
+        opts["_warm_key"] = warm_key
     x = _ImplicitSolve.apply(b, T, opts, *params)
     return x, (opts.get("_info") or [{}])[-1]

@@ -127,20 +127,15 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
             parts["sun_order3"] = j3[None]
     use_diffusion = method in ("diffusion", "reference_pattern+diffusion")
     if method == "discrete_ordinates":
-        from forward.ordinates import delta_m_scaling, ordinates_source
+        from forward.ordinates import ordinates_source
 
-        n = settings.ordinates_n
         dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
-        factor = delta_m_scaling(medium, medium.albedo, n).factor.to(tau_sun.dtype)
-        scaled_t = downsample_seen_by_scatterers(torch.exp(-factor * tau_sun.clamp_min(0.0)), extinction, spec,
-                                                 settings.ms_downsample)
+        scaled_t = _scaled_sun_beam(extinction, tau_sun, spec, medium, settings)
         coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
-                                        scaled_t.to(dt), sun_direction.to(dt), n=n, tol=settings.ordinates_tol)
+                                        scaled_t.to(dt), sun_direction.to(dt), n=settings.ordinates_n,
+                                        tol=settings.ordinates_tol)
         info["ordinates"] = oinfo
-        if towards_eye:
-            from forward.ordinates import project_towards_eye
-
-            coeff = project_towards_eye(coeff, cspec, camera.position)[:, None]
+        coeff = _towards_eye(coeff, cspec, camera.position if towards_eye else None)
         parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
     if use_diffusion:
         gm = mean_cosine(medium.phase_model, torch.as_tensor(medium.g, dtype=sigma_c.dtype), medium.rayleigh_fraction)
@@ -153,6 +148,24 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         info["diffusion"] = dinfo
         parts["sun_diffusion" if method == "diffusion" else "sun_beyond_3rd"] = jd
     return {k: upsample(v, cspec, spec) for k, v in parts.items()}, info
+
+
+def _scaled_sun_beam(extinction, tau_sun, spec: GridSpec, medium, settings) -> torch.Tensor:
+    """The delta-M scaled beam exp(-f' tau_sun) on the multiple-scattering grid, as its scatterers see it."""
+    from forward.ordinates import delta_m_scaling
+
+    factor = delta_m_scaling(medium, medium.albedo, settings.ordinates_n).factor.to(tau_sun.dtype)
+    return downsample_seen_by_scatterers(torch.exp(-factor * tau_sun.clamp_min(0.0)), extinction, spec,
+                                         settings.ms_downsample)
+
+
+def _towards_eye(coeff: torch.Tensor, cspec: GridSpec, eye: torch.Tensor | None) -> torch.Tensor:
+    """(C, M, ...) coefficients, or with an eye (C, 1, ...) already summed towards it."""
+    if eye is None:
+        return coeff
+    from forward.ordinates import project_towards_eye
+
+    return project_towards_eye(coeff, cspec, eye)[:, None]
 
 
 def sources_at_samples(values: dict[str, torch.Tensor], ray_direction: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -230,6 +243,22 @@ def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings,
     scaled problem (integrate with sigma') per sky shape (with ``eye``: (J, 1, nx, ny, nz), already
     evaluated towards it, ``forward.ordinates.project_towards_eye``), the shapes' colours (J, 3)
     (``sky_shapes``: radiance = sum_j J_j colour_j) and info."""
+    fields, colours, info = _ordinates_with_sky(extinction, None, spec, medium, None, sky, settings, eye)
+    return fields, colours, info
+
+
+def sun_and_sky_ordinates_source(extinction, tau_sun, spec: GridSpec, medium, sun_direction, sky, settings,
+                                 eye: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """The sun's orders >= 2 (``higher_order_source``'s "sun_ordinates") and all orders of the sky
+    light (``sky_ordinates_source``) from ONE discrete-ordinates solve: the same operator, the sun's
+    beam and the sky's faces as 1 + J channels of one right-hand side, so every GMRES iteration is
+    one sweep (on the fit's small grids a sweep's cost is mostly per plane, not per channel).
+    Returns (sun (M or 1, nx, ny, nz), sky (J, M or 1, nx, ny, nz), colours (J, 3), info)."""
+    fields, colours, info = _ordinates_with_sky(extinction, tau_sun, spec, medium, sun_direction, sky, settings, eye)
+    return fields[0], fields[1:], colours, info
+
+
+def _ordinates_with_sky(extinction, tau_sun, spec: GridSpec, medium, sun_direction, sky, settings, eye):
     from forward.ordinates import ordinates_source
 
     dt = ordinates_dtype(extinction.dtype, settings.ordinates_tol)
@@ -239,13 +268,11 @@ def sky_ordinates_source(extinction, spec: GridSpec, medium, sky, settings,
     def boundary(directions):  # (K, 3) towards the sky -> (K, J) radiance per shape
         return shapes(directions.to(extinction.dtype)).to(dt)
 
+    beam = None if tau_sun is None else _scaled_sun_beam(extinction, tau_sun, spec, medium, settings).to(dt)
     coeff, info = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
-                                   None, None, n=settings.ordinates_n, boundary_radiance=boundary,
-                                   tol=settings.ordinates_tol)
-    info = dict(info, sky_shapes=int(colours.shape[0]))
-    if eye is not None:
-        from forward.ordinates import project_towards_eye
-
-        coeff = project_towards_eye(coeff, cspec, eye)[:, None]
+                                   beam, None if sun_direction is None else sun_direction.to(dt), n=settings.ordinates_n,
+                                   boundary_radiance=boundary, tol=settings.ordinates_tol)
+    info = dict(info, sky_shapes=int(colours.shape[0]), ms_grid=list(cspec.shape))
+    coeff = _towards_eye(coeff, cspec, eye)
     fields = torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(coeff.shape[0])], 0)
     return fields, colours, info

@@ -258,16 +258,17 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
         C = given.shape[0]
         plane_shape = tuple(geometry.shape[p] for p in perm[1:])
         bc = boundary[:, idx] if boundary is not None else None
+        # the source in each direction, all planes at once (C, Kg, n, nb, nc), or None (no source)
+        S_all = torch.einsum("km,cmnab->cknab", Yg, src) if src is not None else None
+        if bm is not None:
+            assert bp is not None, "a beam needs its beam_phase"
+            beam_term = bm[:, None] * bp[None, :, None, None, None]
+            S_all = beam_term if S_all is None else S_all + beam_term
         I_prev, S_prev = None, None
         planes = []
         for step in range(n):
             i = step if sign > 0 else n - 1 - step  # upwind to downwind
-            S = Y.new_zeros((C, Kg) + plane_shape)
-            if src is not None:
-                S = S + torch.einsum("km,cmab->ckab", Yg, src[:, :, i])
-            if bm is not None:
-                assert bp is not None, "a beam needs its beam_phase"
-                S = S + bm[:, i][:, None] * bp[None, :, None, None]
+            S = S_all[:, :, i] if S_all is not None else Y.new_zeros((C, Kg) + plane_shape)
             if I_prev is None:
                 shape = (C, Kg) + tuple(S.shape[2:])
                 I_up = bc[:, :, None, None].expand(shape) if bc is not None else S.new_zeros(shape)
@@ -281,11 +282,11 @@ def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, sourc
                     I_up = _interp(I_prev, gr["W"], bc)
                     S_up = _interp(S_prev, gr["W"], None)
             I = I_up * gr["e"][i][None] + S * gr["A"][i][None] + S_up * gr["B"][i][None]
-            planes.append(torch.einsum("km,ckab->cmab", wYg, I))
+            planes.append(I)
             I_prev, S_prev = I, S
         if sign < 0:
             planes.reverse()
-        moments = torch.stack(planes, 2)  # (C, M, n, nb, nc) in storage order
+        moments = torch.einsum("km,cknab->cmnab", wYg, torch.stack(planes, 2))  # (C, M, n, nb, nc), storage order
         inverse = [perm.index(q) for q in range(3)]
         parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
     return cast(torch.Tensor, sum(parts))
@@ -314,10 +315,11 @@ def sweep_transpose(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Ten
         G = adjoint_moments.permute(*range(lead), *[lead + p for p in perm])  # (C, M, n, nb, nc)
         n = geometry.shape[perm[0]]
         I_next = S_next = None  # the downstream plane's adjoints times its e and B
+        I_given = torch.einsum("km,cmnab->cknab", wYg, G)  # every plane's moments' adjoints per direction
         planes = []
         for step in range(n - 1, -1, -1):  # downwind to upwind
             i = step if sign > 0 else n - 1 - step
-            I_bar = torch.einsum("km,cmab->ckab", wYg, G[:, :, i])
+            I_bar = I_given[:, :, i]
             S_bar = None
             if I_next is not None:
                 assert S_next is not None
@@ -326,11 +328,11 @@ def sweep_transpose(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Ten
                 I_bar = I_bar + both[:C]
                 S_bar = both[C:]
             S_bar = I_bar * gr["A"][i][None] + (S_bar if S_bar is not None else 0.0)
-            planes.append(torch.einsum("km,ckab->cmab", Yg, S_bar))
+            planes.append(S_bar)
             I_next, S_next = I_bar * gr["e"][i][None], I_bar * gr["B"][i][None]
         if sign > 0:
             planes.reverse()  # collected downwind first: back to storage order
-        moments = torch.stack(planes, 2)
+        moments = torch.einsum("km,cknab->cmnab", Yg, torch.stack(planes, 2))
         inverse = [perm.index(q) for q in range(3)]
         parts.append(moments.permute(0, 1, *[2 + q for q in inverse]))
     return cast(torch.Tensor, sum(parts))
@@ -355,11 +357,14 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
             scatterers see it, or None (no beam).
         sun_direction: (3,) towards the sun.
         n: angular resolution (n cosines x 2n azimuths, spherical harmonics to degree n - 1).
-        boundary_radiance: callable(directions (K, 3) towards the sky) -> (K, C) radiance entering the
+        boundary_radiance: callable(directions (K, 3) towards the sky) -> (K, J) radiance entering the
             grid, or None (no sky).
     Returns:
         coefficients (C, M, nx, ny, nz) of the orders >= 2 source function (C = 1 for the sun per unit
-        irradiance, 3 for the sky), and info.
+        irradiance, J for the sky; with both, C = 1 + J: the sun's channel first, then the sky's,
+        solved together so that every GMRES iteration is one sweep of all of them), and info.
+        Each channel's right-hand side is scaled to unit norm for the solve (exact: the operator
+        does not mix channels), so that GMRES's tolerance holds for each about equally.
     """
     from forward.budget import check_memory
 
@@ -393,8 +398,14 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         beam_phase = (((2 * lvec + 1) / (4 * math.pi) * chi_s)[:, None] * Pl).sum(0)  # truncated p'
         beam = (albedo_s * scaled_sun_transmittance.to(dtype))[None]
     if boundary_radiance is not None:
-        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (C, K): light travelling along dirs
+        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (J, K): light travelling along dirs
+        if beam is not None:  # solved together: the sun's channel first, then the sky's
+            J = bc.shape[0]
+            beam = torch.cat([beam, beam.new_zeros((J,) + beam.shape[1:])], 0)
+            bc = torch.cat([bc.new_zeros((1, bc.shape[1])), bc], 0)
     b = sweep(geo, Y, w, None, beam, beam_phase, bc)  # moments of the first-order (scaled) radiance
+    # per channel to unit norm (a detached constant: exact in value and gradient)
+    scale = b.detach().flatten(1).norm(dim=1).clamp_min(torch.finfo(dtype).tiny)[:, None, None, None, None]
 
     # the sweep geometry depends on sigma_s: give the adjoint its dependence through a wrapper that
     # rebuilds the geometry when gradients are needed
@@ -405,9 +416,10 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     def T_transpose(v, a_m_, sigma_s_):  # sigma_s_ has the values geo was built from
         return a_m_[None, :, None, None, None] * sweep_transpose(geo, Y, w, v)
 
-    phi, info = implicit_linear_solve(T_params, b, (a_m, sigma_s), transpose=T_transpose, tol=tol, restart=restart,
-                                      max_iter=max_iter)
-    coeff = a_m[None, :, None, None, None] * phi
+    kind = "+".join(k for k, v in (("sun", beam), ("sky", bc)) if v is not None)
+    phi, info = implicit_linear_solve(T_params, b / scale, (a_m, sigma_s), transpose=T_transpose, tol=tol,
+                                      restart=restart, max_iter=max_iter, warm_key="ordinates:" + kind)
+    coeff = a_m[None, :, None, None, None] * (phi * scale)
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
                 seconds=time.perf_counter() - t0)
     return coeff, info

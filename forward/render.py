@@ -276,8 +276,20 @@ def render(
         towards_eye = towards_eye_is_smooth(spec, camera.position, settings.ordinates_n, settings.ms_downsample)
         info["ordinates_towards_eye"] = towards_eye
 
-    # scattering orders >= 2 (per unit sun irradiance), computed on the grid
-    if settings.multiple_scattering != "none":
+    # scattering orders >= 2 (per unit sun irradiance), computed on the grid; with the ordinates and
+    # sky light, the sun's and the sky's solves are one (forward.orders.sun_and_sky_ordinates_source)
+    joint_sky = None
+    if settings.multiple_scattering == "discrete_ordinates" and settings.sky_elements > 0:
+        from forward.orders import sun_and_sky_ordinates_source
+
+        sun_do, sky_do, sky_colours, joint_info = sun_and_sky_ordinates_source(
+            extinction, tau_sun, spec, medium, sun_dir, sky, settings, eye=camera.position if towards_eye else None)
+        info.update(multiple_scattering="discrete_ordinates", ms_grid=joint_info["ms_grid"], ordinates=joint_info,
+                    sky_ordinates=joint_info)
+        ordinates_fields["sun_ordinates"] = sun_do[None]
+        joint_sky = sky_do
+        lap("multiple_scattering")
+    elif settings.multiple_scattering != "none":
         from forward.orders import higher_order_source
 
         higher, ms_info = higher_order_source(extinction, tau_sun, spec, medium, sun_dir, camera, settings,
@@ -300,13 +312,9 @@ def render(
     if settings.sky_elements > 0 and settings.multiple_scattering == "discrete_ordinates":
         # the sky is the ordinates solve's boundary source: all its orders from one solve
         # (forward.orders.sky_ordinates_source); no sky elements
-        from forward.orders import sky_ordinates_source
-
-        sky_do, sky_colours, sky_do_info = sky_ordinates_source(extinction, spec, medium, sky, settings,
-                                                                eye=camera.position if towards_eye else None)
-        info["sky_ordinates"] = sky_do_info
-        ordinates_fields["sky_ordinates"] = sky_do
-        lap("sky_light")
+        # (solved with the sun's, above)
+        assert joint_sky is not None
+        ordinates_fields["sky_ordinates"] = joint_sky
     elif settings.sky_elements > 0:
         from forward.sky_light import sky_light_terms
 

@@ -379,3 +379,41 @@ def test_kept_phase_integrates_to_one_minus_f(model, g):
     assert float(2 * math.pi * (kept * mu * w).sum()) == pytest.approx(float(chi[1] - dm.f), abs=1e-10)
     if g == 0.0:
         assert torch.allclose(kept, phase_function(mu, 0.0, model, 0.0))
+
+
+def test_sun_and_sky_solved_together_equal_the_separate_solves():
+    """``sun_and_sky_ordinates_source`` solves the sun's beam and the sky's faces as channels of one
+    right-hand side (one sweep per GMRES iteration): the same fields, and the same gradients in the
+    extinction, as the sun's solve (``higher_order_source``) and the sky's (``sky_ordinates_source``)."""
+    from forward.camera import PinholeCamera
+    from forward.lights import ConstantSky
+    from forward.metaballs import voxelize_metaballs
+    from forward.orders import higher_order_source, sky_ordinates_source, sun_and_sky_ordinates_source
+    from forward.render import RenderSettings
+    from forward.transmittance import optical_depth_towards
+
+    c, r, d, spec, _ = _two_ball_scene(8, 3)
+    cam = PinholeCamera(torch.tensor([0.1, -2.0, 0.2], dtype=D), torch.zeros(3, dtype=D),
+                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 30.0, 3, 3)
+    ext = (8.0 * voxelize_metaballs(c, r, d, spec)).requires_grad_()
+    sun = torch.tensor([0.3, -0.2, 0.9], dtype=D)
+    sun = sun / sun.norm()
+    med = Medium(torch.tensor(8.0, dtype=D), 0.99, 0.8, "henyey_greenstein", 0.0)
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D), torch.tensor([0.1, 0.08, 0.05], dtype=D))
+    settings = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=3, ordinates_tol=1e-10,
+                              ms_downsample=1, sky_elements=6)
+    tau = optical_depth_towards(ext, spec, sun)
+    sun_joint, sky_joint, colours, info = sun_and_sky_ordinates_source(ext, tau, spec, med, sun, sky, settings)
+    sun_alone = higher_order_source(ext, tau, spec, med, sun, cam, settings)[0]["sun_ordinates"]
+    sky_alone, colours_alone, _ = sky_ordinates_source(ext, spec, med, sky, settings)
+    assert sky_joint.shape == sky_alone.shape and sky_joint.shape[0] == 2  # two shapes: sky and ground
+    assert float(sun_alone.detach().abs().max()) > 1e-3 and float(sky_alone.detach().abs().max()) > 1e-3
+    torch.testing.assert_close(sun_joint, sun_alone, rtol=1e-7, atol=1e-10)
+    torch.testing.assert_close(sky_joint, sky_alone, rtol=1e-7, atol=1e-10)
+    torch.testing.assert_close(colours, colours_alone)
+    w1 = torch.linspace(0.5, 1.5, sun_alone.numel(), dtype=D).reshape(sun_alone.shape)
+    w2 = torch.linspace(1.5, 0.2, sky_alone.numel(), dtype=D).reshape(sky_alone.shape)
+    (g_joint,) = torch.autograd.grad((sun_joint * w1).sum() + (sky_joint * w2).sum(), ext, retain_graph=True)
+    (g_alone,) = torch.autograd.grad((sun_alone * w1).sum() + (sky_alone * w2).sum(), ext)
+    assert float(g_alone.abs().max()) > 0
+    torch.testing.assert_close(g_joint, g_alone, rtol=1e-6, atol=1e-9)

@@ -357,7 +357,19 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
     see the module docstring. ``stop_after`` (tests) simulates a kill after that many iterations
     (after the checkpoint is written). With ``outdir``, checkpoints go there and, with
     ``write_outputs``, the report files at the end. Balls start from view 0's cloud mask; grow and
-    prune look at view 0 and test removals on every view's loss."""
+    prune look at view 0 and test removals on every view's loss.
+
+    The transport solves inside the renders start from the previous render's solution
+    (``forward.krylov.warm_starts``), forgotten at every checkpoint (written or not), so that a
+    resumed fit repeats the uninterrupted one exactly."""
+    from forward.krylov import warm_starts
+
+    with warm_starts():
+        return _fit(target, options, outdir, resume, progress, stop_after, write_outputs)
+
+
+def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path | None, resume: bool, progress: bool,
+         stop_after: int | None, write_outputs: bool) -> FitResult:
     from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
     from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
     from cloudfit.fit.params import CloudState, FitParameters
@@ -479,6 +491,9 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         return elapsed_before + time.perf_counter() - t0
 
     def checkpoint(stage, it, st, params_, solver_, u_prior_, stage_loss0_, prior_weight_=0.0):
+        from forward.krylov import clear_warm_starts
+
+        clear_warm_starts()  # a fit resumed from here starts its solves cold, so this one does too
         if ckpt_path is None:
             return
         save_checkpoint(ckpt_path, dict(
