@@ -11,8 +11,10 @@ reported parameter. Fits are resumable: a finished target's row is kept in out/a
 
     python experiments/fit_acceptance.py [seed ...]       # fit (default: every target made)
     python experiments/fit_acceptance.py --table          # collect -> docs/data/fit_acceptance.csv
-    python experiments/fit_acceptance.py --do [seed ...]  # variant: discrete ordinates (n = 2) in the
-                                                          # full-size stage -> fit_do/, fit_acceptance_do.csv
+    python experiments/fit_acceptance.py --defaults [seed ...]  # today's FitOptions() defaults
+                                                          # -> fit_defaults/, fit_acceptance_defaults.csv
+    python experiments/fit_acceptance.py --do [seed ...]  # variant: diffusion in the coarse stages, discrete
+                                                          # ordinates (n = 2) at full size -> fit_do/, fit_acceptance_do.csv
     python experiments/fit_acceptance.py --model-error    # variant: model_error = 0.15 (a free gain with that
                                                           # prior) -> fit_model_error/, fit_acceptance_model_error.csv
 
@@ -139,7 +141,9 @@ def table(sub: str = "fit") -> None:
 
 def main() -> None:
     variant = "--do" in sys.argv
-    sub = "fit_do" if variant else ("fit_model_error" if "--model-error" in sys.argv else "fit")
+    defaults = "--defaults" in sys.argv
+    sub = ("fit_defaults" if defaults else "fit_do" if variant else
+           "fit_model_error" if "--model-error" in sys.argv else "fit")
     if "--table" in sys.argv:
         table(sub)
         return
@@ -147,9 +151,12 @@ def main() -> None:
     seeds = [int(a) for a in sys.argv[1:] if not a.startswith("--")] or sorted(
         int(p.name[4:]) for p in SET.glob("seed*") if (p / "truth.json").is_file())
     # the targets' own per-pixel noise at 32 spp is 30-60 %: poor_fit's 50 % threshold is for photos
-    opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0,
-                      final_ms_method="discrete_ordinates" if variant else "same",  # the table: "same"
-                      model_error=0.15 if sub == "fit_model_error" else 0.0)
+    if defaults:
+        opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0)
+    else:  # the first wave's table and its variants: diffusion in the coarse stages
+        opts = FitOptions(time_limit_s=1800, poor_fit_rmse=0.0, ms_method="diffusion",
+                          final_ms_method="discrete_ordinates" if variant else "same",  # the table: "same"
+                          model_error=0.15 if sub == "fit_model_error" else 0.0)
     for s in seeds:
         d = SET / f"seed{s}"
         if not (d / "truth.json").is_file():

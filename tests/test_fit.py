@@ -230,9 +230,10 @@ def test_photo_render_settings_follow_the_options():
     t = Target(image=img, cloud=cloud, weight=np.ones((16, 16), np.float32), kind="photo", path="synthetic.png",
                background=img * ~cloud[..., None], exposure_known=False)
     model, _, _ = build_model(t, FitOptions())  # the full model by default
-    assert model.settings.multiple_scattering == "diffusion" and model.settings.sky_elements == 6
-    model, _, _ = build_model(t, FitOptions(ms_method="discrete_ordinates", sky_elements=14))
-    assert model.settings.multiple_scattering == "discrete_ordinates" and model.settings.sky_elements == 14
+    assert model.settings.multiple_scattering == "discrete_ordinates" and model.settings.sky_elements == 6
+    assert model.settings.ordinates_n == 2
+    model, _, _ = build_model(t, FitOptions(ms_method="diffusion", sky_elements=14))
+    assert model.settings.multiple_scattering == "diffusion" and model.settings.sky_elements == 14
     model, _, _ = build_model(t, FitOptions(model="single"))
     assert model.settings.multiple_scattering == "none" and model.settings.sky_elements == 0
     with pytest.raises(Exception, match="ms_method"):

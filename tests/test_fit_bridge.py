@@ -332,7 +332,7 @@ def test_bridge_forward_mode_through_the_diffusion_solve():
     torch.set_num_threads(1)
     target = render_scene_target(random_cloud_scene(5, n_balls=3, size=16, resolution=14, multiple_scattering="diffusion"),
                                  name="bridge-ms")
-    opts = FitOptions(dtype="float64", levels=0, iters=[1], max_balls=3)
+    opts = FitOptions(dtype="float64", levels=0, iters=[1], max_balls=3, ms_method="diffusion")
     model, base, _ = build_model(target, opts)
     assert model.settings.multiple_scattering == "diffusion"
     state, _, _ = initial_state(target, model, base, opts)

@@ -42,6 +42,8 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUTDIR/checkpoint.pt")
     p.add_argument("--seed", type=int, help="seed of the built-in target (default 3)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; --batch workers use 1 each)")
     p.add_argument("--batch", metavar="FOLDER_OR_LIST", help="fit every image of a folder (or listed in a text file) into "
                                                             "OUTDIR/<name>/, resumable, with OUTDIR/summary.csv")
     p.add_argument("--workers", type=int, default=1, help="--batch: local processes (default 1)")
@@ -87,6 +89,13 @@ def fit_command(args) -> int:
     from cloudfit.imageio import check_writable
 
     t0 = time.perf_counter()
+    threads = getattr(args, "threads", None)
+    if threads is not None:
+        if threads < 1:
+            raise CloudfitInputError("--threads must be >= 1", key="--threads", expected="a positive integer", got=threads)
+        import torch
+
+        torch.set_num_threads(threads)
     opts = _options_from_args(args)
     out = Path(args.output)
     check_writable(out / "report.json", "fit output directory")

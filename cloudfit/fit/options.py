@@ -66,15 +66,16 @@ class FitOptions(Schema):
         "forward model of the fit: full = orders >= 2 by ms_method and sky light on the cloud from sky_elements elements (the "
         "default); single = single scattering only (fast preview, biased: the missing orders are absorbed into g); scene = the "
         "render settings of the target's scene file (photos: as full)"))
-    ms_method: MsMethod = key("diffusion", (
-        "model = full: how orders >= 2 are computed (diffusion: fast; discrete_ordinates: converging, 5-10x the cost per "
-        "iteration, see docs/multiple-scattering.md)"))
-    final_ms_method: Literal["same", MsMethod] = key("discrete_ordinates", (
-        "model = full: orders >= 2 of the last (full-size) stage and of the uncertainties: discrete_ordinates (default; "
-        "coarse-to-fine in angular resolution: the cheap diffusion for the coarse stages, the converging solve at full size; on "
-        "the Mitsuba acceptance set it cut the mean bias from -0.4..-29 % to -0.3..-10 % and raised the 2-sigma coverage of tau "
-        "and g from 62 % to 75 %), auto (chosen once, at the start of the last stage, by forward/auto.py for the tolerance "
-        "below; the choice is in the report's info.final_ms_choice) or same (as ms_method)"))
+    ms_method: MsMethod = key("discrete_ordinates", (
+        "model = full: how orders >= 2 are computed in every stage (discrete_ordinates: the converging solve at ordinates_n, "
+        "with the sky light through the same solve, the default; diffusion: 2-3x cheaper per iteration but another model "
+        "than the last stage's: with diffusion in the coarse stages and the ordinates at full size the photo fits were "
+        "0.7-6.8 points worse, see docs/fitting.md)"))
+    final_ms_method: Literal["same", MsMethod] = key("same", (
+        "model = full: orders >= 2 of the last (full-size) stage and of the uncertainties: same (as ms_method, the "
+        "default), a method (e.g. diffusion coarse stages with discrete_ordinates at full size, the default before "
+        "2026-12-21), or auto (chosen once, at the start of the last stage, by forward/auto.py for the tolerance below; "
+        "the choice is in the report's info.final_ms_choice)"))
     tolerance: float = key(0.05, (
         "final_ms_method = auto: the relative RMSE per cloud pixel that the last stage's method must meet by its own estimate"),
         gt=0.0, lt=1.0)
