@@ -2,7 +2,7 @@
 volpath (through cloudfit/mitsuba_export.py, Russian roulette off), i.e. by a renderer the fit's
 model is not. Used by experiments/fit_acceptance.py.
 
-Per target (seed 0..9), in out/acceptance/<name>/:
+Per target (seed 0..9), in out/acceptance/<name>/ (another image size: out/acceptance<size>/<name>/):
     target.exr   mean of the two halves; alpha = 1 - exp(-tau) of the true density along the camera
                  rays (geometry only: the cloud mask, not the transport)
     halves.npz   the two independent Mitsuba halves (for the target's own noise floor)
@@ -59,6 +59,11 @@ def view_optical_depth(scene_dict: dict, view: int = 0) -> tuple[np.ndarray, flo
     return tau, float(np.median(tau[sel])) if sel.any() else 0.0
 
 
+def set_folder(size: int) -> Path:
+    """out/acceptance for the 64^2 set, out/acceptance<size> for another size."""
+    return OUT if size == 64 else OUT.with_name(f"acceptance{size}")
+
+
 def acceptance_scene(seed: int, size: int = 64, resolution: int = 40) -> tuple[dict, dict]:
     rng = np.random.default_rng(10_000 + seed)
     sd = random_cloud_scene(seed, size=size, resolution=resolution)
@@ -86,7 +91,7 @@ def make_target(seed: int, spp: int, size: int) -> Path:
     import tomli_w
 
     sd, truth = acceptance_scene(seed, size)
-    d = OUT / f"seed{seed}"
+    d = set_folder(size) / f"seed{seed}"
     if (d / "truth.json").is_file():
         return d
     d.mkdir(parents=True, exist_ok=True)
