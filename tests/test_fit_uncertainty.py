@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -140,6 +142,50 @@ def test_a_narrow_prior_pins_g_and_is_reported_as_the_prior():
     assert wide.uncertainty["g"]["sigma"] <= wide.uncertainty["g"]["sigma_image_only"] * (1 + 1e-9)
     assert math.isfinite(wide.uncertainty["optical_thickness"]["value"])
     assert -1.0 <= wide.uncertainty["_meta"]["correlations"]["g~density_scale_log"] <= 1.0
+
+
+def test_prior_conflict_is_the_pull_in_sigmas_of_what_noise_could_do():
+    from cloudfit.fit.uncertainty import prior_conflict
+
+    # linear-Gaussian check: prior N(0, 1), one observation y = q + e, e ~ N(0, s^2): the posterior
+    # mean is y / (1 + s^2), its variance s^2 / (1 + s^2); y's marginal variance is 1 + s^2, so the
+    # posterior mean's is 1 / (1 + s^2) = 1 - var_post, and z = y / sqrt(1 + s^2) exactly
+    for s2, y in ((0.25, 1.3), (4.0, -3.0)):
+        post_mean, post_var = y / (1 + s2), s2 / (1 + s2)
+        assert abs(prior_conflict(post_mean, 0.0, 1.0, post_var) - y / math.sqrt(1 + s2)) < 1e-12
+    # a quantity the image left where the prior put it is in no conflict
+    assert prior_conflict(0.85, 0.85, 0.05, 0.05 ** 2) == 0.0
+    # z over many draws from the model itself: unit variance (coverage of |z| <= 2 about 95 %)
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal(20000)
+    y = q + 0.7 * rng.standard_normal(q.size)
+    z = prior_conflict(y / (1 + 0.49), 0.0, 1.0, 0.49 / 1.49)
+    assert abs(float(np.std(z)) - 1.0) < 0.02 and abs(float(np.mean(np.abs(z) <= 2)) - 0.954) < 0.01
+
+
+def test_the_reported_prior_conflict_is_the_fits_own_pull_and_is_stated_past_two_sigma():
+    """g's truth is 0.68 on this scene and the image alone knows it to about 0.13 (one sigma): a
+    prior at 0.5 +- 0.01 is pulled about 1.2 sigma of what noise could do, a prior at the truth not at
+    all; the reported number is prior_conflict of the fit's own value and posterior sigma, and the
+    sentence names a conflict exactly when |z| > 2."""
+    from cloudfit.fit.uncertainty import determination_statement, prior_conflict
+
+    t = _tiny()
+    zs = []
+    for mean in (0.5, round(t.truth["g"], 3)):
+        r = fit(t, FitOptions(prior_g=[mean, 0.01], g_init=mean, levels=1, iters=[25, 10], max_balls=4, model="scene",
+                              checkpoint_every=0), progress=False)
+        det = r.uncertainty["_meta"]["determination"]["g"]
+        z = det["prior_conflict_sigma"]
+        expect = prior_conflict(float(r.state.g), mean, 0.01, r.uncertainty["g"]["sigma"] ** 2)
+        assert abs(z - expect) < 1e-6 * max(1.0, abs(expect)), (z, expect)
+        assert det["statement"] == determination_statement(det["information_fraction"], z, mean, 0.01)
+        zs.append(z)
+    assert 0.7 < zs[0] < 2.0 and abs(zs[1]) < 0.3, zs
+    assert "conflict" not in determination_statement(0.95, 1.9, 0.85, 0.05)
+    s = determination_statement(0.7, -2.7, 0.85, 0.05)
+    assert s.startswith("partly determined") and "in conflict with its prior (0.85 +- 0.05)" in s and "below by 2.7" in s
+    assert "above by 3.0" in determination_statement(0.2, 3.0, 0.85, 0.05)
 
 
 def test_full_model_uncertainty_uses_exact_jacobians():

@@ -12,8 +12,10 @@ within a block count once) and ``J_z`` the Jacobian of the priors' standardised 
 mapped to physical values by the Jacobian of the transforms. A direction along which Lambda is
 singular is not identified (sigma = inf). For a prior's quantity q the *information fraction*
 ``1 - var_post(q) / var_prior(q)`` says how much of its value the image determined (< 0.5: "not
-determined by the image: the value is the prior's"). Without a prior, a g with sigma > 0.1 is
-reported as not determined.
+determined by the image: the value is the prior's"), and ``prior_conflict`` how far the image pulled it
+from the prior in sigmas of what noise could do (|z| > 2 is stated: on real photos the fitted g
+sat 0.07-0.09 below the water-cloud prior, the model's error absorbed into g). Without a prior, a g
+with sigma > 0.1 is reported as not determined.
 
 Variables ``v`` (``uncertainty_params``):
 * ``global`` (default): the free scene-wide coordinates (g, albedo, extinction, sun, exposure, white
@@ -127,6 +129,31 @@ def central_difference_jacobian(fn, v0: torch.Tensor, h: float = 1e-3) -> np.nda
             e[i] = h
             cols.append(((fn(v0 + e) - fn(v0 - e)) / (2 * h)).double().numpy())
     return np.stack(cols, 1)
+
+
+def prior_conflict(value: float, prior_mean: float, prior_sigma: float, posterior_variance: float) -> float:
+    """How far the image pulled a quantity from its Gaussian prior, in sigmas of what that pull
+    could be by noise: (value - mean) / sqrt(sigma_prior^2 - sigma_post^2). In a linear-Gaussian
+    model with the prior true, the posterior mean minus the prior mean has exactly that variance
+    (the prior's variance minus the posterior's), so |z| > 2 is a prior-data conflict at about 95 %.
+    A quantity the image does not inform (sigma_post -> sigma_prior) and did not move gives 0."""
+    reduction = max(prior_sigma ** 2 - posterior_variance, 1e-12 * prior_sigma ** 2)
+    return (value - prior_mean) / math.sqrt(reduction)
+
+
+def determination_statement(information_fraction: float, conflict_sigma: float, prior_mean: float,
+                            prior_sigma: float) -> str:
+    """The report's sentence on a prior's quantity: how much the image determined it and, where
+    |conflict| > 2, that the image and the prior disagree."""
+    frac = information_fraction
+    statement = ("determined by the image" if frac >= 0.9 else
+                 "partly determined by the image (the prior contributes)" if frac >= 0.5 else
+                 "not determined by the image: the value is the prior's")
+    if abs(conflict_sigma) > 2.0:
+        statement += (f"; in conflict with its prior ({prior_mean:g} +- {prior_sigma:g}): the image pulls it "
+                      f"{'above' if conflict_sigma > 0 else 'below'} by {abs(conflict_sigma):.1f} sigma, which is the "
+                      "forward model's error absorbed into it or a cloud the prior does not describe, not a measurement")
+    return statement
 
 
 def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: int = 8) -> dict:
@@ -245,8 +272,9 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         for k, a in others.items():
             den = math.sqrt(max(float(ag @ cov_v @ ag), 1e-300) * max(float(a @ cov_v @ a), 1e-300))
             corr[f"g~{k}"] = float(ag @ cov_v @ a) / den
-    # what the image determines
+    # what the image determines, and where it disagrees with a prior
     determination = {}
+    state_at_optimum = obj.params.unpack(red.u_of_v(v0), obj.base)
     for p in priors:
         if p.quantity == "g":
             a = D[red.names.index("g")] if "g" in red.names else None
@@ -258,11 +286,9 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
             continue
         vpost = float(a @ cov_v @ a)
         frac = 1.0 - vpost / p.sigma ** 2
-        determination[p.quantity] = dict(
-            information_fraction=frac, prior=p.to_json(),
-            statement=("determined by the image" if frac >= 0.9 else
-                       "partly determined by the image (the prior contributes)" if frac >= 0.5 else
-                       "not determined by the image: the value is the prior's"))
+        conflict = prior_conflict(float(p.value(state_at_optimum).detach()), p.mean, p.sigma, vpost)
+        determination[p.quantity] = dict(information_fraction=frac, prior=p.to_json(), prior_conflict_sigma=conflict,
+                                         statement=determination_statement(frac, conflict, p.mean, p.sigma))
     if not any(p.quantity == "g" for p in priors) and "g" in out:
         sd = out["g"]["sigma_image_only"]
         determination["g"] = dict(sigma_image_only=sd, statement="determined by the image" if sd <= 0.03 else
