@@ -58,8 +58,13 @@ def fit_render_settings(settings, options: FitOptions, sky):
 
 def final_render_settings(settings, options: FitOptions):
     """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full);
-    "auto" is resolved later, once, by ``pinned_auto_settings``."""
-    if options.model != "full" or options.final_ms_method == "same":
+    "auto" is resolved later, once, by ``pinned_auto_settings``; ``final_ordinates_n`` in place of
+    ``ordinates_n`` where given (coarse to fine in angular resolution)."""
+    if options.model != "full":
+        return settings
+    if options.final_ordinates_n is not None:
+        settings = dataclasses.replace(settings, ordinates_n=options.final_ordinates_n)
+    if options.final_ms_method == "same":
         return settings
     return dataclasses.replace(settings, multiple_scattering=options.final_ms_method, tolerance=options.tolerance)
 
@@ -662,7 +667,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         # the Jacobian by double-vjp JVPs is exact only to the tolerance of the iterative solves inside
         # the model (the ordinates' GMRES at 1e-3 gave <v, J t> vs <J^T v, t> 2e-4 apart, and central
         # differences of a solve at that tolerance are worse): solve tightly for these few columns
-        set_settings(dataclasses.replace(final_settings, ordinates_tol=min(final_settings.ordinates_tol, 1e-7)))
+        set_settings(dataclasses.replace(final_settings, ordinates_tol=min(final_settings.ordinates_tol,
+                                                                     options.uncertainty_ordinates_tol)))
         try:
             unc = uncertainties(final_obj, u_star, options.uncertainty_params, options.noise_block_px)
         except Exception as exc:  # report, never crash at the end of a fit

@@ -80,6 +80,9 @@ class FitOptions(Schema):
         "final_ms_method = auto: the relative RMSE per cloud pixel that the last stage's method must meet by its own estimate"),
         gt=0.0, lt=1.0)
     ordinates_n: int = key(2, "discrete ordinates in a fit: angular resolution n (2 n^2 directions)", ge=2, le=16)
+    final_ordinates_n: int | None = key(None, (
+        "model = full: the discrete ordinates' n in the last (full-size) stage and the uncertainties (default: "
+        "ordinates_n)"), ge=2, le=16)
     sky_elements: Literal[0, 6, 14, 18, 26] = key(6, (
         "model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky "
         "colour)"))
@@ -135,6 +138,9 @@ class FitOptions(Schema):
         "global: over the scene-wide parameters (g, albedo, exposure, sun, ..., a common density scale and a common size scale "
         "of the balls; the balls' shapes held): a few Jacobian columns; all: over every free parameter (one Jacobian column "
         "each)"))
+    uncertainty_ordinates_tol: float = key(1e-7, (
+        "GMRES relative residual of the discrete-ordinates solves while the uncertainties' Jacobian is taken (their "
+        "double-vjp JVPs are exact only to it; below 1e-5 the solve runs in float64)"), gt=0.0, lt=1.0)
     noise_block_px: int = key(8, (
         "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)
     photo_fov_deg: float = key(45.0, "photos: vertical field of view of the default camera", unit="deg", ge=1.0, le=170.0)
