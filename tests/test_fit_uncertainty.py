@@ -184,7 +184,9 @@ def test_the_reported_prior_conflict_is_the_fits_own_pull_and_is_stated_past_two
     assert "conflict" not in determination_statement(0.95, 1.9, 0.85, 0.05)
     s = determination_statement(0.7, -2.7, 0.85, 0.05)
     assert s.startswith("partly determined") and "in conflict with its prior (0.85 +- 0.05)" in s and "below by 2.7" in s
-    assert "above by 3.0" in determination_statement(0.2, 3.0, 0.85, 0.05)
+    s = determination_statement(0.05, -13.0, 0.85, 0.05)  # moved far while the curvature says uninformed
+    assert s.startswith("not determined by the image;") and "the value is the prior's" not in s and "below by 13.0" in s
+    assert determination_statement(0.05, 0.3, 0.85, 0.05) == "not determined by the image: the value is the prior's"
 
 
 def test_full_model_uncertainty_uses_exact_jacobians():

@@ -146,13 +146,15 @@ def determination_statement(information_fraction: float, conflict_sigma: float, 
     """The report's sentence on a prior's quantity: how much the image determined it and, where
     |conflict| > 2, that the image and the prior disagree."""
     frac = information_fraction
+    conflict = abs(conflict_sigma) > 2.0
     statement = ("determined by the image" if frac >= 0.9 else
                  "partly determined by the image (the prior contributes)" if frac >= 0.5 else
-                 "not determined by the image: the value is the prior's")
-    if abs(conflict_sigma) > 2.0:
-        statement += (f"; in conflict with its prior ({prior_mean:g} +- {prior_sigma:g}): the image pulls it "
-                      f"{'above' if conflict_sigma > 0 else 'below'} by {abs(conflict_sigma):.1f} sigma, which is the "
-                      "forward model's error absorbed into it or a cloud the prior does not describe, not a measurement")
+                 "not determined by the image" + ("" if conflict else ": the value is the prior's"))
+    if conflict:
+        statement += (f"; in conflict with its prior ({prior_mean:g} +- {prior_sigma:g}): the fit pulled it "
+                      f"{'above' if conflict_sigma > 0 else 'below'} by {abs(conflict_sigma):.1f} sigma of what noise "
+                      "could do, which is the forward model's error absorbed into it (or a cloud the prior does not "
+                      "describe), not a measurement")
     return statement
 
 
