@@ -336,3 +336,27 @@ def test_photo_sky_light_on_the_cloud_is_not_scaled_by_the_exposure():
     assert float(sky.abs().max()) > 0.01 * float(sun.abs().max())  # the sky part is there to be tested
     gain0 = 2.0 ** float(state.exposure_stops) * state.wb_gains()
     torch.testing.assert_close((img1 - img0).double(), (gain0 * sun).double(), rtol=1e-4, atol=1e-6)
+
+
+def test_thickness_starts_go_on_from_the_lowest_first_stage_image_loss():
+    """init_thickness_starts: the first stage runs from every start (the balls' densities x each
+    scale); the fit goes on from the one with the lowest image loss, i.e. exactly as a one-start fit
+    from that scale would (single scattering here: no warm-started solves, so bit for bit)."""
+    target = tiny_target(2, n=3, size=24, res=16)
+    starts = [3.0, 1.0, 0.3]
+    multi = fit(target, quick(init_thickness_starts=starts), progress=False)
+    ts = multi.info["thickness_starts"]
+    losses = [t["image_loss"] for t in ts["trials"]]
+    assert [t["scale"] for t in ts["trials"]] == starts and all(math.isfinite(x) for x in losses)
+    assert len(set(losses)) == 3  # the starts really differ
+    assert ts["chosen"] == starts[int(np.argmin(losses))]
+    assert ts["chosen"] != starts[0]  # measured: x 1 wins here, so the fit must take a probe's state
+    assert any(s["action"] == "thickness start" for s in multi.structure)
+    one = fit(target, quick(init_thickness_starts=[ts["chosen"]]), progress=False)
+    assert "thickness_starts" not in one.info
+    torch.testing.assert_close(multi.state.densities, one.state.densities, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(multi.state.centres, one.state.centres, rtol=1e-6, atol=1e-9)
+    with pytest.raises(Exception, match="init_thickness_starts"):
+        FitOptions(init_thickness_starts=[1.0, 0.0])
+    with pytest.raises(Exception, match="init_thickness_starts"):
+        FitOptions(init_thickness_starts=[])

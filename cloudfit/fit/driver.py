@@ -443,6 +443,15 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
     priors: list = []
 
+    def fresh_start(scale: float):
+        """The initial state (from the target alone, deterministic), its balls' densities x ``scale``."""
+        st, discs_, init_info_ = initial_state(target, model, base, options)
+        st = dataclasses.replace(st, densities=st.densities * float(scale))
+        st = _exposure_init(st, model, target, levels_data, free)
+        if elevation_min > -89.5:  # the sun above the horizon: start inside the bound
+            st = dataclasses.replace(st, sun_elevation_deg=st.sun_elevation_deg.clamp(1.0, 89.0))
+        return st, discs_, init_info_
+
     history: list = []
     structure: list = []
     elapsed_before = 0.0
@@ -463,10 +472,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         priors = [Prior(**p) for p in info.get("priors", [])]
         info["resumed_from"] = dict(stage=start_stage, iteration=start_iter, elapsed_s=elapsed_before)
     else:
-        state, discs, init_info = initial_state(target, model, base, options)
-        state = _exposure_init(state, model, target, levels_data, free)
-        if elevation_min > -89.5:  # the sun above the horizon: start inside the bound
-            state = dataclasses.replace(state, sun_elevation_deg=state.sun_elevation_deg.clamp(1.0, 89.0))
+        state, discs, init_info = fresh_start(options.init_thickness_starts[0])
         priors = build_priors(options, free, state, target.kind)
         init_info["priors"] = [p.to_json() for p in priors]
         info.update(init_info)
@@ -507,6 +513,57 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             solver=None if solver_ is None else solver_.state_dict(),
             u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_, prior_weight=prior_weight_,
             history=history, structure=structure, elapsed=elapsed(), info=info, evaluations=total_evals))
+
+    def image_loss(st, stage):
+        """The image part of the stage's loss at st (all views), for comparing starts."""
+        from cloudfit.fit.views import objective_views
+
+        prm = FitParameters.for_state(stage_free(stage), st, **param_kw)
+        with torch.no_grad():
+            return sum(float(v.loss_fn.total(v.image(prm.pack(st))[0]))
+                       for v in objective_views(objective_for(st, prm, stage)))
+
+    def thickness_starts(main_state, n_iters):
+        """One view of a thick cloud has a thin-cloud local minimum (backlit, bright sky): run the
+        first stage from each other start of ``init_thickness_starts`` as the main run ran it and
+        continue from the start whose image loss is lowest (``info["thickness_starts"]``)."""
+        nonlocal total_evals
+        trials = [dict(scale=options.init_thickness_starts[0], image_loss=image_loss(main_state, 0))]
+        states = [main_state]
+        stage_s = elapsed()
+        for scale in options.init_thickness_starts[1:]:
+            if time_limit is not None and elapsed() + stage_s > time_limit:
+                trials.append(dict(scale=scale, image_loss=None, skipped="time limit"))
+                continue
+            st, _, _ = fresh_start(scale)
+            prm = FitParameters.for_state(stage_free(0), st, **param_kw)
+            u0 = prm.pack(st)
+            obj = objective_for(st, prm, 0, u0)
+            if priors:
+                obj.with_prior_weight(stage_prior_weight(obj, u0, options.noise_block_px)["variance"])
+            slv = _make_solver(options.stage_solver(False), obj, u0, options, n_iters)
+            finite = True
+            for _ in range(n_iters):
+                loss_, conv_ = slv.step()
+                if not math.isfinite(loss_):
+                    finite = False
+                    break
+                if conv_:
+                    break
+            total_evals += obj.evaluations
+            if not finite:
+                trials.append(dict(scale=scale, image_loss=None, skipped="not finite"))
+                continue
+            st = prm.unpack(slv.u.detach().clone(), st).detach()
+            trials.append(dict(scale=scale, image_loss=image_loss(st, 0)))
+            states.append(st)
+        ok = [t for t in trials if t["image_loss"] is not None]  # one per entry of states
+        best = min(range(len(ok)), key=lambda i: ok[i]["image_loss"])
+        info["thickness_starts"] = dict(trials=trials, chosen=ok[best]["scale"])
+        structure.append(dict(stage=0, action="thickness start", balls=states[best].num_balls,
+                              criterion=f"densities x {ok[best]['scale']:g} at the start: the lowest first-stage "
+                                        f"image loss of {[t['scale'] for t in trials]}"))
+        return states[best]
 
     try:
         for stage in range(start_stage, n_stages):
@@ -602,6 +659,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                 break
             if converged and stage == n_stages - 1:
                 status = FitStatus.converged
+            if stage == 0 and n_stages > 1 and len(options.init_thickness_starts) > 1:
+                state = thickness_starts(state, n_iters)
             if stage < n_stages - 1:
                 if options.prune or options.grow:
                     state = structure_round(state, model, levels_data[level],
