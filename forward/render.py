@@ -52,8 +52,8 @@ class RenderSettings:
         scaled optical depths except for the forward peak, see render()), so components["sun_single"]
         is then the scaled problem's first order, not the plain single scattering ("none" gives that).
     sun_near_voxels: first_order = exact: voxel edges of each sun path integrated exactly.
-    ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates" (experimental,
-        forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
+    ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates"
+        (forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
         GMRES tolerance; with sky_elements > 0 the sky goes through the same solve.
     tolerance: multiple_scattering = "auto": the target relative RMSE per cloud pixel; auto picks
         the cheapest method and angular resolution whose error, estimated on a preview, meets it

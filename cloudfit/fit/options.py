@@ -60,10 +60,11 @@ class FitOptions(Schema):
         "voxels along the longest axis at full size (default: the scene's density.resolution, 64 for photos)"), ge=8, le=512)
     dtype: Literal["float32", "float64"] = key("float32", "render precision")
     max_balls: int = key(24, "most balls of the initial packing and of growth", ge=1, le=512)
-    init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([1.0, 3.0], (
+    init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([1.0], (
         "density scales of the initial balls: the first stage runs from each, the fit goes on from the one with the lowest "
-        "image loss (one view of a thick cloud has a thin-cloud local minimum: on the Mitsuba acceptance set x 3 found the "
-        "thick one where x 1 did not); [1.0] = one start"), min_length=1, max_length=6)
+        "first-stage image loss (against the thin-cloud local minimum of one view of a thick cloud); [1.0] = one start, "
+        "the default: [1, 3] on the Mitsuba acceptance set took x 3 on 2 of 8 targets and left the coverage as it was, "
+        "see docs/fitting.md"), min_length=1, max_length=6)
     init_coverage: float = key(0.97, "initial packing stops at this fraction of cloud pixels covered", ge=0.0, le=1.0)
     min_radius_px: float = key(1.5, "smallest initial ball radius in pixels", unit="px", ge=0.0)
     model: Literal["full", "single", "scene"] = key("full", (
