@@ -209,7 +209,7 @@ def _exposure_init(state, model, target, levels_data, free):
 # ---------------------------------------------------------------------------------------------
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
-                    stage: int, views: list | None = None):
+                    stage: int, views: list | None = None, density_scale: float = 1.0):
     """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
     quarter of the balls per round, the least useful first, never the last ball), then grow up to
     ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
@@ -257,7 +257,7 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
         if not (options.grow and budget > 0 and state.num_balls < options.max_balls):
             break
         n_new = min(budget, options.max_balls - state.num_balls)
-        state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options)
+        state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options, density_scale)
         budget -= len(discs)
         if discs:
             log.append(dict(stage=stage, action="grow", added=len(discs), view=vi,
@@ -268,10 +268,11 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
     return state
 
 
-def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions):
+def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, density_scale: float = 1.0):
     """Up to ``n_new`` balls on one view's under-covered or high-residual cloud pixels (see
-    ``structure_round``), at the median depth of the existing balls along that view. Returns
-    (state, discs)."""
+    ``structure_round``), at the median depth of the existing balls along that view, their
+    densities from the target's alpha as for the initial balls, x ``density_scale`` (the fit's
+    chosen thickness start). Returns (state, discs)."""
     from cloudfit.fit.init import balls_from_discs, pack_discs
 
     with torch.no_grad():
@@ -306,6 +307,7 @@ def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions):
         f = target.width // data.width
         talpha = target.alpha[::f, ::f][: data.height, : data.width]
     c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
+    d = d * float(density_scale)
     state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
                              torch.cat([state.densities, d]))
     return state, discs
@@ -667,7 +669,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                             lambda s, st=stage: objective_for(
                                                 s, FitParameters.for_state(free, s, **param_kw), st),
                                             options, target, structure, stage,
-                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)])
+                                            [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)],
+                                            density_scale=float(info.get("thickness_starts", {}).get(
+                                                "chosen", options.init_thickness_starts[0])))
                 checkpoint(stage + 1, 0, state, None, None, None, None)
                 if stop_after is not None and global_it >= stop_after:
                     bar.close()

@@ -62,7 +62,8 @@ class FitOptions(Schema):
     max_balls: int = key(24, "most balls of the initial packing and of growth", ge=1, le=512)
     init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([1.0], (
         "density scales of the initial balls: the first stage runs from each, the fit goes on from the one with the lowest "
-        "first-stage image loss (against the thin-cloud local minimum of one view of a thick cloud); [1.0] = one start, "
+        "first-stage image loss (against the thin-cloud local minimum of one view of a thick cloud), and balls grown later "
+        "get the chosen scale too; [1.0] = one start, "
         "the default: [1, 3] on the Mitsuba acceptance set took x 3 on 2 of 8 targets and left the coverage as it was, "
         "see docs/fitting.md"), min_length=1, max_length=6)
     init_coverage: float = key(0.97, "initial packing stops at this fraction of cloud pixels covered", ge=0.0, le=1.0)
