@@ -373,12 +373,17 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     L = int(n) - 1
     itemsize = torch.finfo(dtype).bits // 8
     V = sigma.numel()
-    # per direction and cell: the sweep's e, A, B (kept) and about 6 transient planes' worth; per
-    # harmonic and cell: GMRES's restart vectors
-    check_memory(float(V) * (2 * n * n) * itemsize * 9 + float(V) * n * n * itemsize * (restart + 6),
-                 f"discrete ordinates on {tuple(sigma.shape)} cells x {2 * n * n} directions",
-                 "lower render.ordinates_n or raise render.ms_downsample")
     dirs, w = quadrature(n, dtype=dtype, device=device)
+    bc: torch.Tensor | None = None
+    if boundary_radiance is not None:
+        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (J, K): light travelling along dirs
+    C = (scaled_sun_transmittance is not None) + (0 if bc is None else bc.shape[0])  # channels solved
+    # per direction and cell: the sweep's e, A, B (kept), about 6 transient planes' worth and, per
+    # channel, a direction group's source and radiance held whole (2); per channel, harmonic and
+    # cell: GMRES's restart vectors and a few more (the warm start's solution and adjoint among them)
+    check_memory(float(V) * (2 * n * n) * itemsize * (9 + 2 * C) + float(V) * n * n * C * itemsize * (restart + 6),
+                 f"discrete ordinates on {tuple(sigma.shape)} cells x {2 * n * n} directions x {C} channels",
+                 "lower render.ordinates_n or raise render.ms_downsample")
     Y = real_spherical_harmonics(L, dirs)
     dm = delta_m_scaling(medium, albedo, n, dtype, device)
     f, chi_s, albedo_s = dm.f, dm.chi, dm.albedo
@@ -388,7 +393,6 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     geo = SweepGeometry(sigma_s, spacing, dirs)
     beam: torch.Tensor | None = None
     beam_phase: torch.Tensor | None = None
-    bc: torch.Tensor | None = None
     if scaled_sun_transmittance is not None:
         assert sun_direction is not None, "a sun beam needs sun_direction"
         s = sun_direction.to(dtype) / sun_direction.to(dtype).norm()
@@ -397,12 +401,9 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         lvec = torch.arange(L + 1, dtype=dtype, device=device)
         beam_phase = (((2 * lvec + 1) / (4 * math.pi) * chi_s)[:, None] * Pl).sum(0)  # truncated p'
         beam = (albedo_s * scaled_sun_transmittance.to(dtype))[None]
-    if boundary_radiance is not None:
-        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (J, K): light travelling along dirs
-        if beam is not None:  # solved together: the sun's channel first, then the sky's
-            J = bc.shape[0]
-            beam = torch.cat([beam, beam.new_zeros((J,) + beam.shape[1:])], 0)
-            bc = torch.cat([bc.new_zeros((1, bc.shape[1])), bc], 0)
+    if bc is not None and beam is not None:  # solved together: the sun's channel first, then the sky's
+        beam = torch.cat([beam, beam.new_zeros((bc.shape[0],) + beam.shape[1:])], 0)
+        bc = torch.cat([bc.new_zeros((1, bc.shape[1])), bc], 0)
     b = sweep(geo, Y, w, None, beam, beam_phase, bc)  # moments of the first-order (scaled) radiance
     # per channel to unit norm (a detached constant: exact in value and gradient)
     scale = b.detach().flatten(1).norm(dim=1).clamp_min(torch.finfo(dtype).tiny)[:, None, None, None, None]

@@ -278,7 +278,6 @@ def render(
 
     # scattering orders >= 2 (per unit sun irradiance), computed on the grid; with the ordinates and
     # sky light, the sun's and the sky's solves are one (forward.orders.sun_and_sky_ordinates_source)
-    joint_sky = None
     if settings.multiple_scattering == "discrete_ordinates" and settings.sky_elements > 0:
         from forward.orders import sun_and_sky_ordinates_source
 
@@ -287,7 +286,7 @@ def render(
         info.update(multiple_scattering="discrete_ordinates", ms_grid=joint_info["ms_grid"], ordinates=joint_info,
                     sky_ordinates=joint_info)
         ordinates_fields["sun_ordinates"] = sun_do[None]
-        joint_sky = sky_do
+        ordinates_fields["sky_ordinates"] = sky_do  # all of the sky light: no sky elements
         lap("multiple_scattering")
     elif settings.multiple_scattering != "none":
         from forward.orders import higher_order_source
@@ -309,13 +308,8 @@ def render(
     # and interpolated per pixel. sum_s w_s sum_l t_l I_l = sum_l I_l (sum_s w_s t_l), so the march
     # composites the K transmittances and the intensities are applied per ray.
     sky_intensity = None
-    if settings.sky_elements > 0 and settings.multiple_scattering == "discrete_ordinates":
-        # the sky is the ordinates solve's boundary source: all its orders from one solve
-        # (forward.orders.sky_ordinates_source); no sky elements
-        # (solved with the sun's, above)
-        assert joint_sky is not None
-        ordinates_fields["sky_ordinates"] = joint_sky
-    elif settings.sky_elements > 0:
+    # (with the ordinates the sky is their solve's boundary source, all its orders, above)
+    if settings.sky_elements > 0 and settings.multiple_scattering != "discrete_ordinates":
         from forward.sky_light import sky_light_terms
 
         node_dirs, node_weights = _view_grid(camera, settings.sky_view_grid, dtype)

@@ -341,7 +341,7 @@ def test_photo_sky_light_on_the_cloud_is_not_scaled_by_the_exposure():
 def test_thickness_starts_go_on_from_the_lowest_first_stage_image_loss():
     """init_thickness_starts: the first stage runs from every start (the balls' densities x each
     scale); the fit goes on from the one with the lowest image loss, i.e. exactly as a one-start fit
-    from that scale would (single scattering here: no warm-started solves, so bit for bit)."""
+    from that scale would (single scattering here: no warm-started solves, so equal to rounding)."""
     target = tiny_target(2, n=3, size=24, res=16)
     starts = [3.0, 1.0, 0.3]
     multi = fit(target, quick(init_thickness_starts=starts), progress=False)

@@ -14,7 +14,7 @@ singular is not identified (sigma = inf). For a prior's quantity q the *informat
 ``1 - var_post(q) / var_prior(q)`` says how much of its value the image determined (< 0.5: "not
 determined by the image: the value is the prior's"), and ``prior_conflict`` how far the image pulled it
 from the prior in sigmas of what noise could do (|z| > 2 is stated: on real photos the fitted g
-sat 0.07-0.09 below the water-cloud prior, the model's error absorbed into g). Without a prior, a g
+sat 0.05-0.09 below the water-cloud prior, the model's error absorbed into g). Without a prior, a g
 with sigma > 0.1 is reported as not determined.
 
 Variables ``v`` (``uncertainty_params``):
