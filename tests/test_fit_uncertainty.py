@@ -128,14 +128,22 @@ def test_a_narrow_prior_pins_g_and_is_reported_as_the_prior():
     decides: g moves towards the truth and the information fraction is ~1."""
     t = _tiny()
     base = dict(levels=1, iters=[25, 10], max_balls=4, model="scene", g_init=0.5, checkpoint_every=0)
+    narrow_free = fit(t, FitOptions(prior_g=[0.5, 0.002], hold_g_below_information=0.0, **base), progress=False)
+    assert abs(float(narrow_free.state.g) - 0.5) < 0.005 and float(narrow_free.state.g) != 0.5
+    assert narrow_free.uncertainty["g"]["sigma"] <= 0.0021
+    det = narrow_free.uncertainty["_meta"]["determination"]["g"]
+    assert det["information_fraction"] < 0.5 and "not determined" in det["statement"] and "held" not in det
+    # by default such a g is held at the prior's mean in the last stage, and said to be
     narrow = fit(t, FitOptions(prior_g=[0.5, 0.002], **base), progress=False)
-    assert abs(float(narrow.state.g) - 0.5) < 0.005
-    assert narrow.uncertainty["g"]["sigma"] <= 0.0021
+    assert float(narrow.state.g) == pytest.approx(0.5, abs=1e-7) and narrow.info["g_hold"]["held"]
+    assert narrow.info["g_hold"]["information_fraction"] < 0.5 and "g" not in narrow.params.free
     det = narrow.uncertainty["_meta"]["determination"]["g"]
-    assert det["information_fraction"] < 0.5 and "not determined" in det["statement"]
+    assert det["held"] and "held at the prior's mean" in det["statement"]
+    assert 0.0 < narrow.uncertainty["g"]["sigma"] <= 0.0021  # the posterior at the held value, with the prior
     wide = fit(t, FitOptions(prior_g=[0.5, 10.0], **base), progress=False)
     det = wide.uncertainty["_meta"]["determination"]["g"]
     assert det["information_fraction"] > 0.99 and det["statement"] == "determined by the image"
+    assert not wide.info["g_hold"]["held"] and wide.info["g_hold"]["information_fraction"] > 0.9
     assert abs(float(wide.state.g) - t.truth["g"]) < abs(0.5 - t.truth["g"]) - 0.1
     # the posterior sigma with a prior never exceeds the image-only one
     assert wide.uncertainty["g"]["sigma"] <= wide.uncertainty["g"]["sigma_image_only"] * (1 + 1e-9)
@@ -166,14 +174,16 @@ def test_the_reported_prior_conflict_is_the_fits_own_pull_and_is_stated_past_two
     """g's truth is 0.68 on this scene and the image alone knows it to about 0.13 (one sigma): a
     prior at 0.5 +- 0.01 is pulled about 1.2 sigma of what noise could do, a prior at the truth not at
     all; the reported number is prior_conflict of the fit's own value and posterior sigma, and the
-    sentence names a conflict exactly when |z| > 2."""
+    sentence names a conflict exactly when |z| > 2. (From the alpha's density, x 1: from x 3, the
+    default, this 24-px two-ball fit ends in another optimum where the pull is 0.3 sigma.)"""
     from cloudfit.fit.uncertainty import determination_statement, prior_conflict
 
     t = _tiny()
     zs = []
     for mean in (0.5, round(t.truth["g"], 3)):
         r = fit(t, FitOptions(prior_g=[mean, 0.01], g_init=mean, levels=1, iters=[25, 10], max_balls=4, model="scene",
-                              checkpoint_every=0), progress=False)
+                              checkpoint_every=0, init_thickness_starts=[1.0], hold_g_below_information=0.0),
+                progress=False)
         det = r.uncertainty["_meta"]["determination"]["g"]
         z = det["prior_conflict_sigma"]
         expect = prior_conflict(float(r.state.g), mean, 0.01, r.uncertainty["g"]["sigma"] ** 2)
@@ -203,3 +213,59 @@ def test_full_model_uncertainty_uses_exact_jacobians():
     meta = res.uncertainty["_meta"]
     assert meta["jacobian_method"] == "double-vjp JVPs (exact)", meta["jacobian_method"]
     assert meta["bridge_stats"]["adjoint_check"] < 1e-6
+
+
+def test_model_shift_predicts_the_refit_with_the_check_model():
+    """The model-error check: a fit with ordinates n = 2 reports g's linearised move were its model
+    n = 6 (-Cov J^T (r_6 - r_2) / s^2); refitting with n = 6 from the same start moves g by that
+    much (the same balls: only g is free, so the two optima differ by the model alone). Measured:
+    predicted -0.0107, refit -0.0133. sigma is the posterior's and the shift in quadrature; a fit
+    whose model is already n = 6 reports no shift."""
+    sd = random_cloud_scene(2, n_balls=3, size=24, resolution=16, multiple_scattering="discrete_ordinates")
+    sd["medium"].update(albedo=0.999, g=0.85)
+    sd["render"].update(sky_elements=6, ordinates_n=6)
+    t = render_scene_target(sd, name="tiny3")
+    base = dict(levels=1, iters=[0, 30], max_balls=6, time_limit_s=0, checkpoint_every=0, free=["g"], solver="lm",
+                ms_method="discrete_ordinates", uncertainty_params="all", priors=False, grow=False, prune=False)
+    coarse = fit(t, FitOptions(ordinates_n=2, uncertainty_model_check_n=6, **base), progress=False)
+    fine = fit(t, FitOptions(ordinates_n=6, **base), progress=False)
+    u = coarse.uncertainty["g"]
+    moved = float(fine.state.g) - float(coarse.state.g)
+    assert abs(moved) > 0.005, moved  # the two models disagree enough to test the prediction
+    assert u["model_shift"] * moved > 0 and abs(u["model_shift"] - moved) < 0.35 * abs(moved), (u["model_shift"], moved)
+    assert u["sigma"] == pytest.approx(math.hypot(u["sigma_laplace"], u["model_shift"]), rel=1e-12)
+    assert coarse.uncertainty["_meta"]["model_check"]["model"] == "discrete_ordinates n = 6"
+    assert "model_shift" not in fine.uncertainty["g"] and "model_check" not in fine.uncertainty["_meta"]
+
+
+def test_g_undetermined_where_the_free_stage_ends_reruns_the_stage_with_g_held(monkeypatch):
+    """The last stage's start found g determined, its end (at the g it moved to) not: the stage runs
+    again from its start with g held at the prior's mean, once. The information fractions are
+    forced (0.9 at the start, 0.1 at the end) by wrapping the posterior; the control flow, the held
+    value, the report and the rerun's iterations are real."""
+    import cloudfit.fit.driver as driver
+
+    real = driver.uncertainties
+    calls = []
+
+    def forced(*a, **k):
+        out = real(*a, **k)
+        calls.append(len(calls))
+        if len(calls) <= 2 and "g" in out["_meta"].get("determination", {}):
+            out["_meta"]["determination"]["g"]["information_fraction"] = 0.9 if len(calls) == 1 else 0.1
+        return out
+
+    monkeypatch.setattr(driver, "uncertainties", forced)
+    t = _tiny()
+    opts = FitOptions(prior_g=[0.6, 0.05], g_init=0.6, levels=1, iters=[10, 8], max_balls=4, model="scene",
+                      checkpoint_every=0)
+    r = fit(t, opts, progress=False)
+    hold = r.info["g_hold"]
+    assert hold["held"] and hold["decided_at"] == "end" and hold["information_fraction"] == 0.1
+    assert hold["information_fraction_at_start"] == 0.9 and hold["g_at_end_of_free_stage"] != 0.6
+    assert float(r.state.g) == pytest.approx(0.6, abs=1e-7) and "g" not in r.params.free
+    assert [s["action"] for s in r.structure].count("g held (rerun)") == 1
+    assert len(r.history) == 10 + 2 * 8  # the last stage twice
+    assert len(calls) == 3  # start, end, final posterior: no second rerun
+    det = r.uncertainty["_meta"]["determination"]["g"]
+    assert det["held"] and "where a pass with g free ended" in det["statement"]

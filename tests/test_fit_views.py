@@ -157,7 +157,8 @@ def test_two_views_fit_recovers_the_density_better_than_one():
     """A cloud of two balls side by side along view 0's line of sight: view 0 sees them as one
     silhouette, a second view at 90 deg separates them. Same model as the targets (a consistency
     check of the summed objective and of growing balls on the worst-fitted view, not an accuracy
-    claim). Measured: 76 % density rel RMSE with view 0 alone, 20 % with both."""
+    claim). Measured: 52 % density rel RMSE with view 0 alone, 21 % with both (76 % and 20 % from
+    the alpha's density x 1; x 3, the default start, lands view 0 alone in a better optimum)."""
     sd = random_cloud_scene(0, n_balls=1, size=32, resolution=20)
     sd["density"]["metaballs"] = [dict(centre=[0.0, -0.35, 1.55], radius=0.4, density=0.5),
                                   dict(centre=[0.0, 0.35, 1.55], radius=0.4, density=0.5)]
@@ -172,4 +173,5 @@ def test_two_views_fit_recovers_the_density_better_than_one():
         r = fit(views[:n] if n > 1 else views[0], opts, progress=False)
         s = r.state
         errs[n] = density_volume_error((s.centres, s.radii, s.densities), truth, float(s.extinction_scale), 6.0, 32)
-    assert errs[2]["rel_rmse"] < 0.35 < 0.6 < errs[1]["rel_rmse"], errs
+    assert errs[2]["rel_rmse"] < 0.35 < 0.45 < errs[1]["rel_rmse"], errs
+    assert errs[1]["rel_rmse"] - errs[2]["rel_rmse"] > 0.2, errs

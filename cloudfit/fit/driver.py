@@ -69,6 +69,19 @@ def final_render_settings(settings, options: FitOptions):
     return dataclasses.replace(settings, multiple_scattering=options.final_ms_method, tolerance=options.tolerance)
 
 
+def model_check_settings(settings, options: FitOptions, sky):
+    """The render settings of the uncertainties' model-error check: the final settings with the
+    orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n``; None when
+    the check is off, the fit's model is already that (or finer), or ``model = "scene"`` (the scene's
+    render settings are then the model by the user's word: a target rendered with them)."""
+    n = options.uncertainty_model_check_n
+    if n == 0 or options.model == "scene" or (settings.multiple_scattering == "discrete_ordinates" and settings.ordinates_n >= n):
+        return None
+    full = fit_render_settings(settings, options.replace(model="full", ms_method="discrete_ordinates", ordinates_n=n),
+                               sky)
+    return dataclasses.replace(full, ordinates_tol=min(settings.ordinates_tol, 1e-4))
+
+
 def pinned_auto_settings(settings, model, state, width: int, height: int, resolution: int, info: dict):
     """``final_ms_method = "auto"``: the method ``forward.auto`` chooses for this state (the first
     view, full size), chosen once and kept in ``info["final_ms_choice"]`` so that every later render,
@@ -441,6 +454,67 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         held = tuple(g for g in free if g not in ("g", "albedo"))
         return held or free
 
+    def g_is_undetermined(state, groups, stage) -> bool:
+        """Whether the image leaves g to its prior (``hold_g_below_information``): the global Laplace
+        posterior at the stage's start, g free with its prior (``info["g_hold"]``)."""
+        g_prior = [p for p in priors if p.quantity == "g"]
+        if options.hold_g_below_information <= 0 or not g_prior:
+            return False
+        if info.get("g_hold", {}).get("decided_at") == "end":  # the stage's rerun after the end check
+            return True
+        params_ = FitParameters.for_state(groups, state, **param_kw)
+        u0 = params_.pack(state)
+        obj = objective_for(state, params_, stage, u0)
+        obj.with_prior_weight(stage_prior_weight(obj, u0, options.noise_block_px)["variance"])
+        frac = g_information(obj, u0)
+        if frac is None:  # the check is advice: without it g stays free
+            return False
+        held = frac < options.hold_g_below_information
+        info["g_hold"] = dict(held=held, information_fraction=frac, threshold=options.hold_g_below_information,
+                              value=float(state.g), decided_at="start")
+        structure.append(dict(stage=stage, action="g held" if held else "g free", balls=state.num_balls,
+                              criterion=f"the image's information fraction on g at the stage's start {frac:.2f} "
+                                        f"{'<' if held else '>='} hold_g_below_information "
+                                        f"{options.hold_g_below_information:g}"))
+        return held
+
+    def g_information(obj, u) -> float | None:
+        """g's information fraction in the global Laplace posterior of ``obj`` at u (None if it fails)."""
+        current = models[0].settings  # exact JVPs need the tight solves of the final posterior
+        set_settings(dataclasses.replace(current, ordinates_tol=min(current.ordinates_tol,
+                                                                    options.uncertainty_ordinates_tol)))
+        try:
+            unc_ = uncertainties(obj, u, "global", options.noise_block_px)
+            return float(unc_["_meta"]["determination"]["g"]["information_fraction"])
+        except Exception as exc:
+            info["g_hold"] = dict(held=False, error=f"{type(exc).__name__}: {exc}")
+            return None
+        finally:
+            set_settings(current)
+
+    def g_left_to_prior_at_end(obj, u) -> bool:
+        """After a last stage with g free: whether the image determines the g it ended at (the start's
+        check saw another g; backlit, g's information at 0.85 can be high and at the value the fit
+        moved to low). If not, the stage is to be run again with g held (``info["g_hold"]``)."""
+        if options.hold_g_below_information <= 0 or not any(p.quantity == "g" for p in priors):
+            return False
+        frac = g_information(obj, u)
+        if frac is None or frac >= options.hold_g_below_information:
+            if frac is not None:
+                info.setdefault("g_hold", {})["information_fraction_at_end"] = frac
+            return False
+        start = info.get("g_hold", {})
+        info["g_hold"] = dict(held=True, information_fraction=frac, threshold=options.hold_g_below_information,
+                              value=float(options.prior_g[0]), decided_at="end",
+                              information_fraction_at_start=start.get("information_fraction"),
+                              g_at_end_of_free_stage=float(obj.params.unpack(u, obj.base).g))
+        structure.append(dict(stage=n_stages - 1, action="g held (rerun)", balls=state.num_balls,
+                              criterion=f"the image's information fraction on g at the stage's end {frac:.2f} < "
+                                        f"hold_g_below_information {options.hold_g_below_information:g} "
+                                        f"(at its start {start.get('information_fraction', float('nan')):.2f}): the stage "
+                                        f"again from its start with g held at the prior's mean"))
+        return True
+
     elevation_min = 0.5 if (options.priors and options.sun_above_horizon and "sun" in free) else -89.5
     param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
     priors: list = []
@@ -568,7 +642,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         return states[best]
 
     try:
-        for stage in range(start_stage, n_stages):
+        stage = start_stage
+        while stage < n_stages:
+            stage_start_state, stage_t0 = state, elapsed()
             if stage == n_stages - 1:
                 final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res,
                                                       info)
@@ -584,7 +660,10 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                 prior_weight = float(ck.get("prior_weight", 0.0))
                 objective = objective_for(state, params, stage, u_prior, prior_weight)
             else:
-                params = FitParameters.for_state(stage_free(stage), state, **param_kw)
+                stage_groups = stage_free(stage)
+                if stage == n_stages - 1 and "g" in stage_groups and g_is_undetermined(state, stage_groups, stage):
+                    stage_groups = tuple(g for g in stage_groups if g != "g")
+                params = FitParameters.for_state(stage_groups, state, **param_kw)
                 u_prior = params.pack(state)
                 stage_loss0 = None
                 objective = objective_for(state, params, stage, u_prior)
@@ -659,6 +738,15 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             last_u = u_final
             if stop:
                 break
+            if stage == n_stages - 1 and "g" in params.free and g_left_to_prior_at_end(objective, u_final):
+                # the image does not determine the g this stage ended at: the stage again from its start,
+                # g held at the prior's mean (at most once: g is then not free)
+                if time_limit is None or elapsed() + (elapsed() - stage_t0) <= time_limit:
+                    state = stage_start_state
+                    last_objective = None
+                    checkpoint(stage, 0, state, None, None, None, None)
+                    continue
+                info["g_hold"].update(held=False, rerun="skipped: the time limit would be passed")
             if converged and stage == n_stages - 1:
                 status = FitStatus.converged
             if stage == 0 and n_stages > 1 and len(options.init_thickness_starts) > 1:
@@ -677,6 +765,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     bar.close()
                     return FitResult(FitStatus.time_limit, f"killed after {global_it} iterations (test)",
                                      options.solver, history=history, info=info)
+            stage += 1
     finally:
         bar.close()
 
@@ -733,7 +822,31 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         set_settings(dataclasses.replace(final_settings, ordinates_tol=min(final_settings.ordinates_tol,
                                                                      options.uncertainty_ordinates_tol)))
         try:
-            unc = uncertainties(final_obj, u_star, options.uncertainty_params, options.noise_block_px)
+            check = model_check_settings(final_settings, options, model.sky)
+            check_images = None
+            if check is not None:  # the same optimum through a finer model, once per view
+                set_settings(check)
+                with torch.no_grad():
+                    check_images = [vobj.image(u_star)[0] for vobj in objective_views(final_obj)]
+                set_settings(dataclasses.replace(final_settings, ordinates_tol=min(
+                    final_settings.ordinates_tol, options.uncertainty_ordinates_tol)))
+            unc_obj, unc_u = final_obj, u_star
+            if "g" in free and "g" not in final_params.free:  # g held at its prior: its posterior there, with the prior
+                params_g = FitParameters.for_state(tuple(final_params.free) + ("g",), state, **param_kw)
+                unc_obj = objective_for(state, params_g, n_stages - 1, None,
+                                        float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
+                unc_u = params_g.pack(state)
+            unc = uncertainties(unc_obj, unc_u, options.uncertainty_params, options.noise_block_px, check_images,
+                                f"discrete_ordinates n = {check.ordinates_n}" if check is not None else "")
+            if info.get("g_hold", {}).get("held") and "g" in unc.get("_meta", {}).get("determination", {}):
+                det = unc["_meta"]["determination"]["g"]
+                det["held"] = True
+                g_end = info["g_hold"].get("g_at_end_of_free_stage", float("nan"))
+                where = ("at the last stage's start" if info["g_hold"].get("decided_at") == "start" else
+                         f"where a pass with g free ended, at g = {g_end:.3f}")
+                det["statement"] = (f"not determined by the image (information fraction "
+                                    f"{info['g_hold']['information_fraction']:.2f} {where}): held at the prior's mean; "
+                                    f"the sigma is the prior's, narrowed by what the image says")
         except Exception as exc:  # report, never crash at the end of a fit
             unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
         finally:

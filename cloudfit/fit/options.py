@@ -60,12 +60,12 @@ class FitOptions(Schema):
         "voxels along the longest axis at full size (default: the scene's density.resolution, 64 for photos)"), ge=8, le=512)
     dtype: Literal["float32", "float64"] = key("float32", "render precision")
     max_balls: int = key(24, "most balls of the initial packing and of growth", ge=1, le=512)
-    init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([1.0], (
-        "density scales of the initial balls: the first stage runs from each, the fit goes on from the one with the lowest "
-        "first-stage image loss (against the thin-cloud local minimum of one view of a thick cloud), and balls grown later "
-        "get the chosen scale too; [1.0] = one start, "
-        "the default: [1, 3] on the Mitsuba acceptance set took x 3 on 2 of 8 targets and left the coverage as it was, "
-        "see docs/fitting.md"), min_length=1, max_length=6)
+    init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([3.0], (
+        "density scales of the initial balls (x the density their cloud-mask alpha implies): the first stage runs from each, "
+        "the fit goes on from the one with the lowest first-stage image loss (against the thin-cloud local minimum of one "
+        "view of a thick cloud), and balls grown later get the chosen scale too; the default [3.0]: on the Mitsuba "
+        "acceptance set it raised the optical thickness's 2-sigma coverage from 38 to 62 % against [1.0] (the multi-start "
+        "[1, 3] chose x 3 on 2 of 8 and left it at 38 %), see docs/fitting.md"), min_length=1, max_length=6)
     init_coverage: float = key(0.97, "initial packing stops at this fraction of cloud pixels covered", ge=0.0, le=1.0)
     min_radius_px: float = key(1.5, "smallest initial ball radius in pixels", unit="px", ge=0.0)
     model: Literal["full", "single", "scene"] = key("full", (
@@ -117,6 +117,12 @@ class FitOptions(Schema):
         "fit g and albedo in the coarse stages too (default: held at their initial values until the full-size stage, where the "
         "image's noise is measured; in the coarse stages the shape misfit is model error that g absorbed: a Mitsuba target's g "
         "went from 0.84 to 0.73)"))
+    hold_g_below_information: float = key(0.5, (
+        "with a g prior: at the full-size stage's start the Laplace posterior (global variables) measures how much of g the "
+        "image determines; below this information fraction g is held at the prior's mean in that stage (the image cannot "
+        "place it, and letting it move along the tau (1 - g) valley turned model error into g 0.65-0.76 and optical "
+        "thicknesses 0.3-0.6x on Mitsuba targets) and reported with its prior-width posterior; 0 = g always free"),
+        ge=0.0, le=1.0)
     albedo_init: float = key(0.999, "initial albedo", ge=0.01, le=0.99999)
     albedo_min: float = key(0.9, (
         "lower bound of a fitted albedo (water clouds in visible light: 0.99-0.99999; with single scattering the albedo trades "
@@ -147,6 +153,12 @@ class FitOptions(Schema):
     uncertainty_ordinates_tol: float = key(1e-7, (
         "GMRES relative residual of the discrete-ordinates solves while the uncertainties' Jacobian is taken (their "
         "double-vjp JVPs are exact only to it; below 1e-5 the solve runs in float64)"), gt=0.0, lt=1.0)
+    uncertainty_model_check_n: int = key(6, (
+        "angular resolution of the model-error check: at the optimum the image is rendered once more by discrete ordinates "
+        "at this n (sun and sky through the solve), and each reported quantity's linearised move to that model is added "
+        "to its sigma in quadrature (0 = off; skipped where the fit's model is already ordinates at this n or above, and for "
+        "model = scene)"),
+        ge=0, le=16)
     noise_block_px: int = key(8, (
         "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)
     photo_fov_deg: float = key(45.0, "photos: vertical field of view of the default camera", unit="deg", ge=1.0, le=170.0)

@@ -170,8 +170,10 @@ def report_dict(result, target, options) -> dict:
                              sky_scale=_f(s.sky_scale))
     d["parameters"] = {k: v for k, v in result.uncertainty.items() if k != "_meta"}
     d["uncertainty_method"] = dict(result.uncertainty.get("_meta", {}))
-    d["uncertainty_method"].setdefault("note", "sigma: posterior 1-sigma (with the priors; 'inf' = not identified); "
-                                       "sigma_iid: the same with independent residuals; sigma_image_only: without the priors")
+    d["uncertainty_method"].setdefault("note", "sigma: posterior 1-sigma (with the priors; 'inf' = not identified) and, "
+                                       "with the model check, its model_shift in quadrature (sigma_laplace: the "
+                                       "posterior's alone); sigma_iid: the posterior with independent residuals; "
+                                       "sigma_image_only: without the priors")
     if target.truth is not None:
         d["truth"] = {k: v for k, v in target.truth.items() if k != "metaballs"}
     d["history"] = result.history

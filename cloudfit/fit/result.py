@@ -88,11 +88,17 @@ class FitResult:
                   "density_scale_log"):
             if k in self.uncertainty:
                 u = self.uncertainty[k]
-                lines.append(f"{k} = {u['value']:.4f} +- {u['sigma']:.2g}")
+                extra = ""
+                if "model_shift" in u:  # the posterior's sigma and the model check's shift, in quadrature
+                    extra = (f" (posterior {u['sigma_laplace']:.2g}, model shift {u['model_shift']:+.2g}"
+                             f"{': model-limited' if u.get('model_limited') else ''})")
+                lines.append(f"{k} = {u['value']:.4f} +- {u['sigma']:.2g}{extra}")
         meta = self.uncertainty.get("_meta", {})
         for q, d in meta.get("determination", {}).items():
             frac = d.get("information_fraction")
-            lines.append(f"{q}: {d['statement']}" + (f" (information fraction {frac:.2f})" if frac is not None else ""))
+            lines.append(f"{q}: {d['statement']}" + (
+                "" if frac is None else f" (information fraction at the optimum {frac:.2f})" if d.get("held")
+                else f" (information fraction {frac:.2f})"))
         for k, c in meta.get("correlations", {}).items():
             lines.append(f"correlation {k}: {c:+.2f}")
         return "\n".join(lines)

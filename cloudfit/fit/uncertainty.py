@@ -17,6 +17,22 @@ from the prior in sigmas of what noise could do (|z| > 2 is stated: on real phot
 sat 0.05-0.09 below the water-cloud prior, the model's error absorbed into g). Without a prior, a g
 with sigma > 0.1 is reported as not determined.
 
+**Model error, the check** (``uncertainty_model_check_n``, default 6): the Laplace sigma is what the
+image's noise leaves; it says nothing of the forward model's own error, which moves the optimum
+itself (on Mitsuba targets g sat 4-17 such sigmas below its prior). At the optimum the image is
+rendered once more by a finer model (discrete ordinates at n = 6, sun and sky through the solve),
+and the optimum's linearised move to that model, the Gauss-Newton step of the same posterior with
+the finer model's residuals,
+
+    dv = -Cov_v sum_views J^T (r_check - r) / s^2,
+
+is reported per quantity as ``model_shift`` (a . dv for a quantity of gradient a) and added to its
+sigma in quadrature (``sigma_laplace`` keeps the posterior's): the error of the fit's model
+measured against a better one, not against reality. ``model_limited`` flags a shift beyond two
+posterior sigmas: there the linearisation is out of its range (backlit Mitsuba targets: optical
+thickness 28 +- 7 with a shift of +66) and the number says "the model's error dominates", not how
+much.
+
 Variables ``v`` (``uncertainty_params``):
 * ``global`` (default): the free scene-wide coordinates (g, albedo, extinction, sun, exposure, white
   balance, sky scale, in the fit's unconstrained form) plus ``density_scale_log`` (every ball's
@@ -158,9 +174,16 @@ def determination_statement(information_fraction: float, conflict_sigma: float, 
     return statement
 
 
-def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: int = 8) -> dict:
+def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: int = 8,
+                  check_images: list[torch.Tensor] | None = None, check_name: str = "") -> dict:
     """Posterior 1-sigma of the variables, derived quantities, correlations and determination
-    statements at u (see the module docstring). Returns {name: {value, sigma, ...}, "_meta": {...}}."""
+    statements at u (see the module docstring). Returns {name: {value, sigma, ...}, "_meta": {...}}.
+
+    ``check_images``: per view, the image (H, W, 3) that a more accurate forward model (``check_name``)
+    renders at u. Then every quantity also gets its *model shift*, the linearised move of the
+    optimum were the fit's model replaced by the check model (``model_shift``, module docstring),
+    and ``sigma`` is the posterior sigma and that shift in quadrature (``sigma_laplace`` the
+    posterior's alone)."""
     from cloudfit.fit.jax_bridge import BridgeAdjointError, TorchFunction
     from cloudfit.fit.losses import Objective
     from cloudfit.fit.priors import block_noise_variance, block_sums, level_block
@@ -198,6 +221,7 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
     Ji_all, Jr, Jz = J[:n_img], J[n_img:n_img + n_ridge], J[n_img + n_ridge:]
     H_data, H_iid = np.zeros((P, P)), np.zeros((P, P))
     noises, row = [], 0
+    shift_grad = np.zeros(P)
     for vi, o in enumerate(views):  # each view's residuals with their own block noise
         data = o.data
         n_v = o.num_image_residuals()
@@ -216,6 +240,10 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         s2_iid = max(noise["iid_variance"], 1e-300)
         H_data += Ji.T @ Ji / s2
         H_iid += Ji.T @ Ji / s2_iid
+        if check_images is not None:  # the gradient of the data term were the model the check model
+            with torch.no_grad():
+                r_check = o.loss_fn.residuals(check_images[vi].to(o.data.image.dtype)).detach().double().numpy()
+            shift_grad += Ji.T @ (r_check - r[row - n_v:row]) / s2
         if vi == 0:
             H_data += Jr.T @ Jr / s2
             H_iid += Jr.T @ Jr / s2_iid
@@ -228,6 +256,9 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
     cov_d, null_d, _ = _pinv_psd(H_data)
     cov_iid, _, _ = _pinv_psd(H_iid + H_prior)
 
+    # the optimum's linearised move to the check model: Lambda dv = -J^T (r_check - r) / s^2
+    dv = -(cov_v @ shift_grad) if check_images is not None else None
+
     vt = v0.clone()
     D = torch.autograd.functional.jacobian(red.physical, vt).numpy()
     phys = red.physical(vt).detach().numpy()
@@ -238,8 +269,8 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
     out: dict = {}
     for i, n in enumerate(red.names):
         a = D[i]
-        out[n] = dict(value=float(phys[i]), sigma=sig(a, cov_v, null_w), sigma_iid=sig(a, cov_iid, null_w),
-                      sigma_image_only=sig(a, cov_d, null_d))
+        out[n] = _with_model_shift(dict(value=float(phys[i]), sigma=sig(a, cov_v, null_w), sigma_iid=sig(a, cov_iid, null_w),
+                                        sigma_image_only=sig(a, cov_d, null_d)), a, dv)
     # derived quantities: gradients in v
     derived = {}
     if "albedo" in obj.params.free:
@@ -256,8 +287,9 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         (gr,) = torch.autograd.grad(val, x, allow_unused=True)
         a = np.zeros(P) if gr is None else gr.detach().numpy()
         grads[name] = a
-        out[name] = dict(value=float(val.detach()), sigma=sig(a, cov_v, null_w), sigma_iid=sig(a, cov_iid, null_w),
-                         sigma_image_only=sig(a, cov_d, null_d), derived=True)
+        out[name] = _with_model_shift(dict(value=float(val.detach()), sigma=sig(a, cov_v, null_w),
+                                           sigma_iid=sig(a, cov_iid, null_w), sigma_image_only=sig(a, cov_d, null_d),
+                                           derived=True), a, dv)
     # correlations of g
     corr = {}
     if "g" in red.names:
@@ -305,4 +337,23 @@ def uncertainties(objective, u: torch.Tensor, mode: str = "global", block_px: in
         unidentified_directions=int((eig <= max(eig.max(), 1e-300) * 1e-12).sum()) if eig.size else 0,
         jacobian_shape=[int(N), int(P)], jacobian_method=jacobian_method, bridge_stats=dict(tf.stats), correlations=corr,
         determination=determination, priors=[p.to_json() for p in priors])
+    if dv is not None:
+        out["_meta"]["model_check"] = dict(
+            model=check_name, note="model_shift: the optimum's linearised move were the fit's model replaced by this one, "
+                                   "-Cov J^T (r_check - r) / s^2; sigma = sigma_laplace (+) |model_shift|")
     return out
+
+
+def _with_model_shift(entry: dict, a: np.ndarray, dv: np.ndarray | None) -> dict:
+    """Add the model shift a . dv of a quantity with gradient ``a`` and make ``sigma`` the posterior
+    sigma and the shift in quadrature (``sigma_laplace`` keeps the posterior's)."""
+    if dv is None:
+        return entry
+    shift = float(a @ dv)
+    entry["model_shift"] = shift
+    # past two posterior sigmas the two models disagree beyond where the linearisation is a
+    # measurement: the shift is then a warning of the model's error, not its size
+    entry["model_limited"] = bool(abs(shift) > 2 * entry["sigma"])
+    entry["sigma_laplace"] = entry["sigma"]
+    entry["sigma"] = math.hypot(entry["sigma"], shift) if math.isfinite(entry["sigma"]) else entry["sigma"]
+    return entry
