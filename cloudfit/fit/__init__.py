@@ -20,10 +20,10 @@ JAX is imported only when an optimistix solver is used.
 # The names below are imported on first use (PEP 562), so that the command line can build its
 # parser (and ``cloudfit --help`` answer) without loading torch.
 _LAZY = {
-    "fit": "cloudfit.fit.driver", "build_model": "cloudfit.fit.driver", "initial_state": "cloudfit.fit.driver",
-    "structure_round": "cloudfit.fit.driver", "level_resolution": "cloudfit.fit.driver",
-    "photo_camera": "cloudfit.fit.driver", "fit_render_settings": "cloudfit.fit.driver",
-    "final_render_settings": "cloudfit.fit.driver",
+    "fit": "cloudfit.fit.driver", "build_model": "cloudfit.fit.setup", "initial_state": "cloudfit.fit.setup",
+    "structure_round": "cloudfit.fit.structure", "level_resolution": "cloudfit.fit.setup",
+    "photo_camera": "cloudfit.fit.setup", "fit_render_settings": "cloudfit.fit.setup",
+    "final_render_settings": "cloudfit.fit.setup",
     "FitOptions": "cloudfit.fit.options", "FitResult": "cloudfit.fit.result", "FitStatus": "cloudfit.fit.result",
     "Target": "cloudfit.fit.targets", "load_target": "cloudfit.fit.targets", "builtin_target": "cloudfit.fit.targets",
     "random_cloud_scene": "cloudfit.fit.targets", "render_scene_target": "cloudfit.fit.targets",

@@ -1,0 +1,118 @@
+"""Model selection between a fit's stages: prune the balls the image does not need, grow new ones
+on the under-covered or badly fitted cloud pixels (see ``cloudfit.fit``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cloudfit.fit.options import FitOptions
+from cloudfit.fit.setup import level_resolution
+from cloudfit.fit.targets import Target
+
+__all__ = ["structure_round"]
+
+
+def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
+                    stage: int, views: list | None = None, density_scale: float = 1.0):
+    """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
+    quarter of the balls per round, the least useful first, never the last ball), then grow up to
+    ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
+    below 0.5, or below half the target's alpha where it is known) and on the high-residual cloud
+    pixels (3x3-mean |luminance error| > ``grow_residual`` x the median cloud luminance), by the same
+    disc packing as the initialisation, at the median depth of the existing balls; a grown ball
+    must then earn its place at the next prune test. Several views (``views``: [(model, data,
+    target)], view 0 first): the prune test uses every view's loss (``objective_factory``), and
+    balls grow on the worst-fitted view's pixels first (largest loss), then on the next
+    view's, until ``grow_max``."""
+
+    def loss_of(s):
+        obj = objective_factory(s)
+        return obj.image_only_loss(obj.params.pack(s))
+
+    base_loss = loss_of(state)
+    B = state.num_balls
+    if options.prune and B > 1:
+        incs = []
+        for b in range(B):
+            keep = [i for i in range(B) if i != b]
+            s = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            incs.append((loss_of(s) - base_loss) / max(base_loss, 1e-30))
+        ranked = np.argsort(incs)
+        log.append(dict(stage=stage, action="prune-test", balls=B,
+                        smallest_increases=[round(float(incs[int(b)]), 6) for b in ranked[:6]]))
+        drop = [int(b) for b in ranked[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
+        if drop:
+            keep = [i for i in range(B) if i not in drop]
+            state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            log.append(dict(stage=stage, action="prune", balls=sorted(drop), loss_increase=[float(incs[b]) for b in sorted(drop)],
+                            criterion=f"relative loss increase < {options.prune_tol}", now=state.num_balls))
+    budget = options.grow_max
+    views = views or [(model, data, target)]
+    order = list(range(len(views)))
+    if len(views) > 1 and options.grow:  # the worst-fitted view grows first
+        from cloudfit.fit.views import objective_views
+
+        obj = objective_factory(state)
+        u0 = obj.params.pack(state)
+        view_loss = [v.image_only_loss(u0) for v in objective_views(obj)]
+        order = sorted(order, key=lambda i: -view_loss[i])
+    for vi in order:
+        v_model, v_data, v_target = views[vi]
+        if not (options.grow and budget > 0 and state.num_balls < options.max_balls):
+            break
+        n_new = min(budget, options.max_balls - state.num_balls)
+        state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options, density_scale)
+        budget -= len(discs)
+        if discs:
+            log.append(dict(stage=stage, action="grow", added=len(discs), view=vi,
+                            discs_px=[[round(v, 2) for v in x] for x in discs],
+                            criterion=f"disc radius >= {options.grow_min_px} px in the under-covered or "
+                                      f"high-residual (> {options.grow_residual:g} x median cloud luminance) pixels",
+                            now=state.num_balls))
+    return state
+
+
+def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, density_scale: float = 1.0):
+    """Up to ``n_new`` balls on one view's under-covered or high-residual cloud pixels (see
+    ``structure_round``), at the median depth of the existing balls along that view, their
+    densities from the target's alpha as for the initial balls, x ``density_scale`` (the fit's
+    chosen thickness start). Returns (state, discs)."""
+    from cloudfit.fit.init import balls_from_discs, pack_discs
+
+    with torch.no_grad():
+        img, alpha, _ = model.render(state, data.width, data.height, data.level,
+                                     level_resolution(model.resolution, data.level))
+    a = alpha.double().numpy()
+    cloud = data.cloud.numpy()
+    if target.alpha is not None and data.level == 0:
+        under = cloud & (a < 0.5 * target.alpha)
+    else:
+        under = cloud & (a < 0.5)
+    if options.grow_residual > 0:
+        from scipy import ndimage
+
+        from cloudfit.fit.targets import luminance
+
+        lt = luminance(data.image.double().numpy())
+        lf = luminance(img.double().numpy())
+        err = ndimage.uniform_filter(np.abs(lf - lt), 3)
+        ref = max(float(np.median(lt[cloud])) if cloud.any() else float(lt.mean()), 1e-12)
+        under = under | (cloud & (err > options.grow_residual * ref))
+    discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
+    if not discs:
+        return state, discs
+    cam = model.camera_for(data.width, data.height)
+    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    fwd = cam.basis()[2]
+    depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
+    depth = float(depths.median())
+    talpha = None
+    if target.alpha is not None:
+        f = target.width // data.width
+        talpha = target.alpha[::f, ::f][: data.height, : data.width]
+    c, r, d = balls_from_discs(discs, cam, depth, float(state.extinction_scale), talpha)
+    d = d * float(density_scale)
+    state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
+                             torch.cat([state.densities, d]))
+    return state, discs
