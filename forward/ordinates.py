@@ -34,6 +34,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from typing import Any, NamedTuple, cast
 
 import torch
@@ -391,6 +392,13 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     degrees = torch.tensor(degree_of_each_harmonic(L), device=device)
     a_m = albedo_s * chi_s[degrees]  # (M,)
     geo = SweepGeometry(sigma_s, spacing, dirs)
+    column_tau = scaled_column_optical_depth(sigma_s.detach(), spacing)
+    if column_tau > THICK_COLUMN and tol > THICK_TOL:
+        warnings.warn(f"discrete ordinates: a column of scaled optical depth {column_tau:.0f} with ordinates_tol {tol:g}: "
+                      f"GMRES stops on a residual dominated by the bright cells, and the light deep inside and "
+                      f"transmitted can be far too dark while 'converged' (a tau-100 slab's transmission -76 % at "
+                      f"1e-3, -1 % at 1e-4, +2.6 % at 1e-5 against DISORT); set render.ordinates_tol to 1e-5",
+                      stacklevel=2)
     beam: torch.Tensor | None = None
     beam_phase: torch.Tensor | None = None
     if scaled_sun_transmittance is not None:
@@ -422,8 +430,24 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
                                       restart=restart, max_iter=max_iter, warm_key="ordinates:" + kind)
     coeff = a_m[None, :, None, None, None] * (phi * scale)
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
-                seconds=time.perf_counter() - t0)
+                scaled_column_optical_depth=column_tau, seconds=time.perf_counter() - t0)
     return coeff, info
+
+
+# GMRES's relative residual is dominated by the brightest cells: in a column thicker than this (scaled
+# optical depth) a tolerance above THICK_TOL leaves the deep and transmitted light too dark while the
+# solve reports convergence (measured on slabs, HG 0.85, albedo 0.99, n = 4, against DISORT: tau 20
+# -1.8 % at 1e-3 vs -1.5 % at 1e-6; tau 50 -2.9 vs -0.7 %; tau 100 -76 % vs +2.7 %, scaled columns
+# 10 / 24 / 48). A warning, not a silent change: tightening costs GMRES iterations (28 -> 48 at tau 100).
+THICK_COLUMN = 30.0
+THICK_TOL = 1e-4
+
+
+def scaled_column_optical_depth(sigma_s: torch.Tensor, spacing) -> float:
+    """The largest optical depth of the (scaled) extinction (nx, ny, nz) along any grid line of any
+    axis: sum over the axis of sigma x spacing, maximised over the other two."""
+    h = [float(v) for v in spacing]
+    return max(float((sigma_s.sum(a) * h[a]).max()) if sigma_s.numel() else 0.0 for a in range(3))
 
 
 def evaluate_harmonics(coeff: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

@@ -417,3 +417,49 @@ def test_sun_and_sky_solved_together_equal_the_separate_solves():
     (g_alone,) = torch.autograd.grad((sun_alone * w1).sum() + (sky_alone * w2).sum(), ext)
     assert float(g_alone.abs().max()) > 0
     torch.testing.assert_close(g_joint, g_alone, rtol=1e-6, atol=1e-9)
+
+
+def test_a_thick_column_needs_a_tight_tolerance_and_is_warned_about():
+    """GMRES stops on a relative residual that the bright upper cells dominate: through a tau-100
+    slab (scaled column 48 at n = 4) the default 1e-3 ends 'converged' with the transmission far too
+    dark (measured -76 %), and the solve says so with a warning; at 1e-5 reflection and transmission
+    are within 5 % of DISORT (measured -3.3 % / +2.6 %). A thin slab is not warned about."""
+    import sys
+    import warnings
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_montecarlo import disort_radiance
+
+    from forward.camera import PinholeCamera
+    from forward.grid import slab_grid
+    from forward.lights import ConstantSky, Sun
+    from forward.render import RenderSettings, render
+
+    D = torch.float64
+    med = Medium(torch.tensor(100.0, dtype=D), 0.99, 0.85, "henyey_greenstein", 0.0)
+    sun = Sun(torch.tensor([0.0, 0.0, 1.0], dtype=D), torch.ones(3, dtype=D))
+    ref, *_ = disort_radiance(100.0, 0.99, 0.85, 1.0, [1.0, -1.0], [-math.pi] * 2)
+    grid = slab_grid(100, half=12.0, nxy=12, dtype=D)
+    centre = torch.tensor([0.0, 0.0, 0.5], dtype=D)
+    cams = [PinholeCamera(centre + torch.tensor([0.0, 0.0, s * 4.0], dtype=D), centre,
+                          torch.tensor([0.0, 1.0, 0.0], dtype=D), 2.0, 3, 3) for s in (1, -1)]
+
+    def radiances(tol):
+        st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4, ms_downsample=1, ordinates_tol=tol)
+        return [float(render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), c, st).radiance[1, 1, 0])
+                for c in cams]
+
+    with pytest.warns(UserWarning, match="ordinates_tol"):
+        loose = radiances(1e-3)
+    assert loose[1] / float(ref[1]) - 1 < -0.3  # the failure the warning is about
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tight = radiances(1e-5)
+    for got, want in zip(tight, ref, strict=True):
+        assert abs(got / float(want) - 1) < 0.05, (got, float(want))
+    thin = Medium(torch.tensor(10.0, dtype=D), 0.99, 0.85, "henyey_greenstein", 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        render(slab_grid(16, half=3.0, nxy=6, dtype=D), thin, sun, ConstantSky(torch.zeros(3, dtype=D)), cams[0],
+               RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4))
