@@ -320,8 +320,8 @@ def test_photo_sky_light_on_the_cloud_is_not_scaled_by_the_exposure():
     # the exposure and white balance scale only the sun's light; the sky part stays as rendered
     # (the bug this guards: the sky's light was multiplied by 2^exposure a second time, and the fits
     # went translucent, docs/fitting.md "Photos")
-    from cloudfit.fit.setup import build_model, initial_state
     from cloudfit.fit.params import sky_light_part
+    from cloudfit.fit.setup import build_model, initial_state
 
     target = load_target(PHOTOS / "ccsn_Cu-N091.jpg", max_size=32, kind="photo")
     opts = FitOptions(max_balls=3)

@@ -162,8 +162,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         return held or free
 
     def g_is_undetermined(state, groups, stage) -> bool:
-        """Whether the image leaves g to its prior (``hold_g_below_information``): the global Laplace
-        posterior at the stage's start, g free with its prior (``info["g_hold"]``)."""
+        """Whether the image leaves g to its prior (``hold_g_below_information``): the Laplace
+        posterior over g and what trades against it (``uncertainty.OPTICS_GROUPS``, the density and
+        size scales) at the stage's start, g free with its prior (``info["g_hold"]``)."""
         g_prior = [p for p in priors if p.quantity == "g"]
         if options.hold_g_below_information <= 0 or not g_prior:
             return False
@@ -186,12 +187,13 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         return held
 
     def g_information(obj, u) -> float | None:
-        """g's information fraction in the global Laplace posterior of ``obj`` at u (None if it fails)."""
+        """g's information fraction in the Laplace posterior of ``obj`` at u over g and what trades
+        against it (albedo, extinction, exposure, the density and size scales; None if it fails)."""
         current = models[0].settings  # exact JVPs need the tight solves of the final posterior
         set_settings(dataclasses.replace(current, ordinates_tol=min(current.ordinates_tol,
                                                                     options.uncertainty_ordinates_tol)))
         try:
-            unc_ = uncertainties(obj, u, "global", options.noise_block_px)
+            unc_ = uncertainties(obj, u, "optics", options.noise_block_px)
             return float(unc_["_meta"]["determination"]["g"]["information_fraction"])
         except Exception as exc:
             info["g_hold"] = dict(held=False, error=f"{type(exc).__name__}: {exc}")

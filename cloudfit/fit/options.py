@@ -118,10 +118,12 @@ class FitOptions(Schema):
         "image's noise is measured; in the coarse stages the shape misfit is model error that g absorbed: a Mitsuba target's g "
         "went from 0.84 to 0.73)"))
     hold_g_below_information: float = key(0.5, (
-        "with a g prior: at the full-size stage's start the Laplace posterior (global variables) measures how much of g the "
-        "image determines; below this information fraction g is held at the prior's mean in that stage (the image cannot "
-        "place it, and letting it move along the tau (1 - g) valley turned model error into g 0.65-0.76 and optical "
-        "thicknesses 0.3-0.6x on Mitsuba targets) and reported with its prior-width posterior; 0 = g always free"),
+        "with a g prior: at the full-size stage's start the Laplace posterior (g, albedo, extinction, exposure, density "
+        "and size scales) measures how much of g the image determines, and again at the stage's end if g stayed free; "
+        "below this information fraction g is held at the prior's mean in that stage (run again from its start where the "
+        "end's check says so): the image cannot place such a g, and letting it move along the tau (1 - g) valley turned "
+        "model error into g 0.65-0.76 and optical thicknesses 0.3-0.6x on Mitsuba targets; the report gives its "
+        "prior-width posterior. 0 = g always free"),
         ge=0.0, le=1.0)
     albedo_init: float = key(0.999, "initial albedo", ge=0.01, le=0.99999)
     albedo_min: float = key(0.9, (

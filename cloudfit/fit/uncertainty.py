@@ -40,6 +40,8 @@ Variables ``v`` (``uncertainty_params``):
   held at the optimum: a handful of Jacobian columns, and the g-density degeneracy (radiance mostly
   a function of tau (1 - g)) is in it. Conditional on the shapes, so somewhat optimistic.
 * ``all``: every free parameter (one Jacobian column each).
+* ``optics`` (the fit's g check, not an option): as ``global`` without the sun, white balance and sky
+  scale, the groups that hardly trade against g.
 
 Derived: ``optical_thickness`` (median over the pixels with alpha > 0.5 of the optical depth along
 the camera rays) and ``log10_one_minus_albedo``, each with its sigma; ``correlations`` of g with the
@@ -54,6 +56,9 @@ import numpy as np
 import torch
 
 GLOBAL_GROUPS = ("g", "albedo", "extinction", "sun", "exposure", "white_balance", "sky_scale")
+# ``"optics"``: the groups that trade against g (with the density and size scales): what the fit's
+# g check needs, at half the columns of ``global`` on a photo (no sun, white balance, sky scale)
+OPTICS_GROUPS = ("g", "albedo", "extinction", "exposure")
 
 
 class ReducedVariables:
@@ -70,8 +75,9 @@ class ReducedVariables:
             return
         sizes = params.group_sizes()
         self.index, self.names, i = [], [], 0
+        groups = OPTICS_GROUPS if mode == "optics" else GLOBAL_GROUPS
         for g, n in sizes.items():
-            if g in GLOBAL_GROUPS:
+            if g in groups:
                 self.index += list(range(i, i + n))
                 self.names += names[i:i + n]
             i += n
