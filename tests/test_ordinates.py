@@ -429,12 +429,12 @@ def test_a_thick_column_needs_a_tight_tolerance_and_is_warned_about():
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from test_montecarlo import disort_radiance
-
     from forward.camera import PinholeCamera
     from forward.grid import slab_grid
     from forward.lights import ConstantSky, Sun
     from forward.render import RenderSettings, render
+
+    from test_montecarlo import disort_radiance
 
     D = torch.float64
     med = Medium(torch.tensor(100.0, dtype=D), 0.99, 0.85, "henyey_greenstein", 0.0)
