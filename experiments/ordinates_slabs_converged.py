@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from ordinates_slabs import _solve_once, slab_view_camera  # noqa: E402
 
 import forward.orders as orders  # noqa: E402
+from cloudfit.fsutil import atomic_path  # noqa: E402
 from forward.grid import slab_grid  # noqa: E402
 from forward.lights import ConstantSky, Medium, Sun  # noqa: E402
 from forward.render import RenderSettings, render  # noqa: E402
@@ -123,13 +124,10 @@ def write_rows(new_rows: list[dict]) -> None:
     rows.update({key_of(r): r for r in new_rows})
     ordered = sorted(rows.values(), key=lambda r: (float(r["tau"]), float(r["sun_zenith"]), float(r["g"]),
                                                    -float(r["cell_optical_depth"]), int(r["ordinates_n"])))
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    tmp = OUT.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(OUT) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(ordered[0]))
         w.writeheader()
         w.writerows(ordered)
-    tmp.replace(OUT)
 
 
 if __name__ == "__main__":

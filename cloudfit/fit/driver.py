@@ -165,8 +165,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         """Whether the image leaves g to its prior (``hold_g_below_information``): the Laplace
         posterior over g and what trades against it (``uncertainty.OPTICS_GROUPS``, the density and
         size scales) at the stage's start, g free with its prior (``info["g_hold"]``)."""
-        g_prior = [p for p in priors if p.quantity == "g"]
-        if options.hold_g_below_information <= 0 or not g_prior:
+        if not g_hold_enabled():
             return False
         if info.get("g_hold", {}).get("decided_at") == "end":  # the stage's rerun after the end check
             return True
@@ -186,6 +185,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                         f"{options.hold_g_below_information:g}"))
         return held
 
+    def g_hold_enabled() -> bool:
+        return options.hold_g_below_information > 0 and any(p.quantity == "g" for p in priors)
+
     def g_information(obj, u) -> float | None:
         """g's information fraction in the Laplace posterior of ``obj`` at u over g and what trades
         against it (albedo, extinction, exposure, the density and size scales; None if it fails)."""
@@ -195,8 +197,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         try:
             unc_ = uncertainties(obj, u, "optics", options.noise_block_px)
             return float(unc_["_meta"]["determination"]["g"]["information_fraction"])
-        except Exception as exc:
-            info["g_hold"] = dict(held=False, error=f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # keeps what an earlier check decided
+            info.setdefault("g_hold", dict(held=False))["error"] = f"{type(exc).__name__}: {exc}"
             return None
         finally:
             set_settings(current)
@@ -205,7 +207,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         """After a last stage with g free: whether the image determines the g it ended at (the start's
         check saw another g; backlit, g's information at 0.85 can be high and at the value the fit
         moved to low). If not, the stage is to be run again with g held (``info["g_hold"]``)."""
-        if options.hold_g_below_information <= 0 or not any(p.quantity == "g" for p in priors):
+        if not g_hold_enabled():
             return False
         frac = g_information(obj, u)
         if frac is None or frac >= options.hold_g_below_information:
@@ -455,7 +457,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     last_objective = None
                     checkpoint(stage, 0, state, None, None, None, None)
                     continue
-                info["g_hold"].update(held=False, rerun="skipped: the time limit would be passed")
+                info["g_hold"].update(held=False, value=info["g_hold"]["g_at_end_of_free_stage"],
+                                      rerun="skipped: the time limit would be passed")
             if converged and stage == n_stages - 1:
                 status = FitStatus.converged
             if stage == 0 and n_stages > 1 and len(options.init_thickness_starts) > 1:
