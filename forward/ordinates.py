@@ -34,7 +34,6 @@ from __future__ import annotations
 import functools
 import math
 import time
-import warnings
 from typing import Any, NamedTuple, cast
 
 import torch
@@ -360,6 +359,8 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         n: angular resolution (n cosines x 2n azimuths, spherical harmonics to degree n - 1).
         boundary_radiance: callable(directions (K, 3) towards the sky) -> (K, J) radiance entering the
             grid, or None (no sky).
+        tol: GMRES's relative tolerance, tightened where a column is optically thick
+            (``thick_column_tolerance``; info: ``tol_requested``, ``tol`` used).
     Returns:
         coefficients (C, M, nx, ny, nz) of the orders >= 2 source function (C = 1 for the sun per unit
         irradiance, J for the sky; with both, C = 1 + J: the sun's channel first, then the sky's,
@@ -393,12 +394,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     a_m = albedo_s * chi_s[degrees]  # (M,)
     geo = SweepGeometry(sigma_s, spacing, dirs)
     column_tau = scaled_column_optical_depth(sigma_s.detach(), spacing)
-    if column_tau > THICK_COLUMN and tol > THICK_TOL:
-        warnings.warn(f"discrete ordinates: a column of scaled optical depth {column_tau:.0f} with ordinates_tol {tol:g}: "
-                      f"GMRES stops on a residual dominated by the bright cells, and the light deep inside and "
-                      f"transmitted can be far too dark while 'converged' (a tau-100 slab's transmission -76 % at "
-                      f"1e-3, -1 % at 1e-4, +2.6 % at 1e-5 against DISORT); set render.ordinates_tol to 1e-5",
-                      stacklevel=2)
+    tol_used = thick_column_tolerance(tol, column_tau)
     beam: torch.Tensor | None = None
     beam_phase: torch.Tensor | None = None
     if scaled_sun_transmittance is not None:
@@ -426,28 +422,51 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
         return a_m_[None, :, None, None, None] * sweep_transpose(geo, Y, w, v)
 
     kind = "+".join(k for k, v in (("sun", beam), ("sky", bc)) if v is not None)
-    phi, info = implicit_linear_solve(T_params, b / scale, (a_m, sigma_s), transpose=T_transpose, tol=tol,
+    phi, info = implicit_linear_solve(T_params, b / scale, (a_m, sigma_s), transpose=T_transpose, tol=tol_used,
                                       restart=restart, max_iter=max_iter, warm_key="ordinates:" + kind)
     coeff = a_m[None, :, None, None, None] * (phi * scale)
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
-                scaled_column_optical_depth=column_tau, seconds=time.perf_counter() - t0)
+                scaled_column_optical_depth=column_tau, tol_requested=float(tol), tol=tol_used,
+                seconds=time.perf_counter() - t0)
     return coeff, info
 
 
-# GMRES's relative residual is dominated by the brightest cells: in a column thicker than this (scaled
-# optical depth) a tolerance above THICK_TOL leaves the deep and transmitted light too dark while the
-# solve reports convergence (measured on slabs, HG 0.85, albedo 0.99, n = 4, against DISORT: tau 20
-# -1.8 % at 1e-3 vs -1.5 % at 1e-6; tau 50 -2.9 vs -0.7 %; tau 100 -76 % vs +2.7 %, scaled columns
-# 10 / 24 / 48). A warning, not a silent change: tightening costs GMRES iterations (28 -> 48 at tau 100).
-THICK_COLUMN = 30.0
-THICK_TOL = 1e-4
+# GMRES's relative residual is dominated by the brightest cells: in an optically thick column the
+# slowly converging diffusion modes that carry the deep and transmitted light are still far off when
+# it reports convergence. Measured on slabs (HG 0.85, albedo 0.99, sun overhead, n = 4, 100 cells,
+# against DISORT; transmission's error at tol 1e-3 / 4e-4 / 1e-4 / 1e-5, in points):
+#   tau 50 (scaled column 24): -2.9 / - / - / -0.7 (1e-6)      tau 62 (30): -4.2 / -2.6 / -0.9 / -0.7
+#   tau 73 (35): -7.8 / -4.4 / -0.7 / -0.1                      tau 100 (48): -76 / - / -1.0 / +2.6
+# So past a scaled column of THICK_COLUMN the tolerance is tightened by a decade per
+# THICK_COLUMN_DECADE of column, down to THICK_TOL_FLOOR (float32 GMRES stalls below it; the
+# discretisation's own error, +2.6 % at tau 100, is then what remains). Continuous in the column, so a
+# fit whose cloud thickens does not see its loss jump; thin clouds (the cumulus preset's column is 11
+# at n = 2, 19 at n = 4) solve exactly as asked.
+THICK_COLUMN = 20.0
+THICK_COLUMN_DECADE = 10.0
+THICK_TOL_FLOOR = 1e-5
+
+
+def thick_column_tolerance(tol: float, column_tau: float) -> float:
+    """The GMRES tolerance used for a requested ``tol`` on a grid whose largest scaled column
+    optical depth is ``column_tau``: ``tol`` up to THICK_COLUMN, then at most
+    1e-3 x 10^(-(column - THICK_COLUMN) / THICK_COLUMN_DECADE), never below THICK_TOL_FLOOR (nor
+    looser than ``tol``: a tighter request is kept)."""
+    if column_tau <= THICK_COLUMN:
+        return float(tol)
+    cap = 1e-3 * 10.0 ** (-(column_tau - THICK_COLUMN) / THICK_COLUMN_DECADE)
+    return float(min(tol, max(cap, THICK_TOL_FLOOR)))
 
 
 def scaled_column_optical_depth(sigma_s: torch.Tensor, spacing) -> float:
-    """The largest optical depth of the (scaled) extinction (nx, ny, nz) along any grid line of any
-    axis: sum over the axis of sigma x spacing, maximised over the other two."""
+    """How optically thick the grid is for diffusion: per axis the largest optical depth of the
+    (scaled) extinction (nx, ny, nz) along any grid line of that axis (sum of sigma x spacing), and
+    of those the smallest: light escapes a thick medium through its thinnest dimension, so a slab's
+    value is its vertical optical depth however wide it is, and a tower's its width."""
+    if not sigma_s.numel():
+        return 0.0
     h = [float(v) for v in spacing]
-    return max(float((sigma_s.sum(a) * h[a]).max()) if sigma_s.numel() else 0.0 for a in range(3))
+    return min(float((sigma_s.sum(a) * h[a]).max()) for a in range(3))
 
 
 def evaluate_harmonics(coeff: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

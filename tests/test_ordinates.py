@@ -419,14 +419,17 @@ def test_sun_and_sky_solved_together_equal_the_separate_solves():
     torch.testing.assert_close(g_joint, g_alone, rtol=1e-6, atol=1e-9)
 
 
-def test_a_thick_column_needs_a_tight_tolerance_and_is_warned_about():
+def test_a_thick_column_gets_a_tighter_tolerance():
     """GMRES stops on a relative residual that the bright upper cells dominate: through a tau-100
-    slab (scaled column 48 at n = 4) the default 1e-3 ends 'converged' with the transmission far too
-    dark (measured -76 %), and the solve says so with a warning; at 1e-5 reflection and transmission
-    are within 5 % of DISORT (measured -3.3 % / +2.6 %). A thin slab is not warned about."""
+    slab (scaled column 48 at n = 4) a fixed 1e-3 ends 'converged' with the transmission far too
+    dark (measured -76 %). The solve tightens its tolerance with the column (thick_column_tolerance),
+    so the default 1e-3 now gives reflection and transmission within 5 % of DISORT (measured -3.3 %
+    / +2.6 %); the failure itself is reproduced by calling the solve with the looser tolerance
+    forced. A thin slab is solved at the tolerance asked for."""
     import sys
-    import warnings
     from pathlib import Path
+
+    import forward.ordinates as ordinates_module
 
     sys.path.insert(0, str(Path(__file__).parent))
     from forward.camera import PinholeCamera
@@ -444,22 +447,38 @@ def test_a_thick_column_needs_a_tight_tolerance_and_is_warned_about():
     centre = torch.tensor([0.0, 0.0, 0.5], dtype=D)
     cams = [PinholeCamera(centre + torch.tensor([0.0, 0.0, s * 4.0], dtype=D), centre,
                           torch.tensor([0.0, 1.0, 0.0], dtype=D), 2.0, 3, 3) for s in (1, -1)]
+    st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4, ms_downsample=1)
+    assert st.ordinates_tol == 1e-3
 
-    def radiances(tol):
-        st = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4, ms_downsample=1, ordinates_tol=tol)
-        return [float(render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), c, st).radiance[1, 1, 0])
-                for c in cams]
+    def radiances():
+        return [render(grid, med, sun, ConstantSky(torch.zeros(3, dtype=D)), c, st) for c in cams]
 
-    with pytest.warns(UserWarning, match="ordinates_tol"):
-        loose = radiances(1e-3)
-    assert loose[1] / float(ref[1]) - 1 < -0.3  # the failure the warning is about
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        tight = radiances(1e-5)
-    for got, want in zip(tight, ref, strict=True):
-        assert abs(got / float(want) - 1) < 0.05, (got, float(want))
+    default = radiances()
+    solve = default[0].info["ordinates"]
+    assert solve["scaled_column_optical_depth"] > 40 and solve["tol_requested"] == 1e-3
+    assert solve["tol"] == pytest.approx(ordinates_module.THICK_TOL_FLOOR)
+    for res, want in zip(default, ref, strict=True):
+        assert abs(float(res.radiance[1, 1, 0]) / float(want) - 1) < 0.05, (float(res.radiance[1, 1, 0]), float(want))
+    original = ordinates_module.thick_column_tolerance
+    try:  # the failure the tightening is for
+        ordinates_module.thick_column_tolerance = lambda tol, column: tol
+        loose = radiances()
+    finally:
+        ordinates_module.thick_column_tolerance = original
+    assert float(loose[1].radiance[1, 1, 0]) / float(ref[1]) - 1 < -0.3
     thin = Medium(torch.tensor(10.0, dtype=D), 0.99, 0.85, "henyey_greenstein", 0.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        render(slab_grid(16, half=3.0, nxy=6, dtype=D), thin, sun, ConstantSky(torch.zeros(3, dtype=D)), cams[0],
-               RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4))
+    res = render(slab_grid(16, half=3.0, nxy=6, dtype=D), thin, sun, ConstantSky(torch.zeros(3, dtype=D)), cams[0],
+                 RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4))
+    assert res.info["ordinates"]["tol"] == 1e-3
+
+
+def test_thick_column_tolerance_is_continuous_and_keeps_tighter_requests():
+    from forward.ordinates import THICK_COLUMN, THICK_COLUMN_DECADE, THICK_TOL_FLOOR, thick_column_tolerance
+
+    assert thick_column_tolerance(1e-3, THICK_COLUMN) == 1e-3
+    assert thick_column_tolerance(1e-3, THICK_COLUMN + 1e-9) == pytest.approx(1e-3, rel=1e-6)
+    assert thick_column_tolerance(1e-3, THICK_COLUMN + THICK_COLUMN_DECADE) == pytest.approx(1e-4)
+    assert thick_column_tolerance(1e-3, 1e4) == THICK_TOL_FLOOR
+    assert thick_column_tolerance(1e-7, 1e4) == 1e-7  # a tighter request (the uncertainties') is kept
+    assert thick_column_tolerance(1e-7, 5.0) == 1e-7
+
