@@ -441,7 +441,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
 # THICK_COLUMN_DECADE of column, down to THICK_TOL_FLOOR (float32 GMRES stalls below it; the
 # discretisation's own error, +2.6 % at tau 100, is then what remains). Continuous in the column, so a
 # fit whose cloud thickens does not see its loss jump; thin clouds (the cumulus preset's column is 11
-# at n = 2, 19 at n = 4) solve exactly as asked.
+# at n = 2, 19 at n = 4 by the all-axis maximum, so at most that) solve exactly as asked.
 THICK_COLUMN = 20.0
 THICK_COLUMN_DECADE = 10.0
 THICK_TOL_FLOOR = 1e-5
