@@ -51,8 +51,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 from acceptance_targets import SKIES, view_optical_depth  # noqa: E402
+from fit_acceptance import blocks  # noqa: E402
 
 from cloudfit.fit.targets import random_cloud_scene  # noqa: E402
+from cloudfit.fsutil import atomic_path, write_atomic  # noqa: E402
 
 OUT = ROOT / "out" / "multiview_g"
 VIEW_NAMES = ("front", "side", "towards_sun")
@@ -91,7 +93,6 @@ def scene_for(seed: int, size: int) -> tuple[dict, dict]:
 def render_cloud(seed: int, size: int, spp: int) -> Path:
     import tomli_w
 
-    from cloudfit.fsutil import atomic_path
     from cloudfit.imageio import write_exr
     from cloudfit.mitsuba_export import mitsuba_module, render_mitsuba
     from cloudfit.scene import build_scene, parse_scene
@@ -101,7 +102,7 @@ def render_cloud(seed: int, size: int, spp: int) -> Path:
         return d
     d.mkdir(parents=True, exist_ok=True)
     sd, truth = scene_for(seed, size)
-    (d / "scene.toml").write_text(tomli_w.dumps(sd), encoding="utf-8")
+    write_atomic(d / "scene.toml", tomli_w.dumps(sd), fsync=False)
     cfg = parse_scene(sd)
     seconds = []
     for v in range(cfg.num_views):
@@ -120,15 +121,10 @@ def render_cloud(seed: int, size: int, spp: int) -> Path:
         write_exr(d / f"view{v}.exr", 0.5 * (halves[0] + halves[1]), 1.0 - np.exp(-tau))
         print(f"seed{seed} view{v} ({VIEW_NAMES[v]}): {seconds[-1]:.0f} s", flush=True)
     truth.update(spp=2 * spp, size=size, mitsuba_variant=mitsuba_module().variant(), mitsuba_seconds=seconds)
-    (d / "truth.json").write_text(json.dumps(truth, indent=1), encoding="utf-8")
+    write_atomic(d / "truth.json", json.dumps(truth, indent=1), fsync=False)  # the seed's done-marker
     print(f"seed{seed}: tau {truth['optical_thickness_views'][0]:.1f} g {truth['g']:.3f} "
           f"1-a {truth['one_minus_albedo']:.1e} {truth['phase']} {truth['sky']} sky", flush=True)
     return d
-
-
-def blocks(img: np.ndarray, b: int = 4) -> np.ndarray:
-    H, W = img.shape[0] // b * b, img.shape[1] // b * b
-    return img[:H, :W].reshape(H // b, b, W // b, b, -1).mean(axis=(1, 3))
 
 
 def view_scores(d: Path, v: int, fit_img: np.ndarray) -> dict:
@@ -183,7 +179,7 @@ def fit_cloud(seed: int, overrides: dict, sub: str = "fit") -> dict:
     row["g_within_0.03"] = abs(row["g_error"]) < 0.03
     row["g_covered"] = abs(row["g_error"]) <= 2.0 * row["g_sigma"]
     row["tau_covered"] = abs(row["tau_fit"] - row["tau_true"]) <= 2.0 * row["tau_sigma"]
-    (out / "multiview_g.json").write_text(json.dumps(row, indent=1), encoding="utf-8")
+    write_atomic(out / "multiview_g.json", json.dumps(row, indent=1), fsync=False)
     print(json.dumps({k: (round(x, 4) if isinstance(x, float) else x) for k, x in row.items()}), flush=True)
     return row
 
@@ -205,7 +201,7 @@ def truth_loss(seed: int, sub: str = "fit", ns=(2, 6)) -> dict:
             grid = build_scene(cfg).density
             losses = image_losses(views, cfg, grid, ms_method="discrete_ordinates", sky_elements=6, ordinates_n=n)
             row[f"{name}_loss_n{n}"] = float(sum(losses))
-    (d / sub / "truth_loss.json").write_text(json.dumps(row, indent=1), encoding="utf-8")
+    write_atomic(d / sub / "truth_loss.json", json.dumps(row, indent=1), fsync=False)
     print(json.dumps(row), flush=True)
     return row
 
@@ -241,8 +237,6 @@ def table(sub: str = "fit") -> None:
         return
     path = ROOT / "docs" / "data" / ("fit_multiview_g.csv" if sub == "fit" else f"fit_multiview_g_{sub}.csv")
     fields = list(dict.fromkeys(k for r in rows for k in r))
-    from cloudfit.fsutil import atomic_path
-
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=fields, restval="")

@@ -448,10 +448,11 @@ THICK_TOL_FLOOR = 1e-5
 
 
 def thick_column_tolerance(tol: float, column_tau: float) -> float:
-    """The GMRES tolerance used for a requested ``tol`` on a grid whose largest scaled column
-    optical depth is ``column_tau``: ``tol`` up to THICK_COLUMN, then at most
+    """The GMRES tolerance used for a requested ``tol`` on a grid whose
+    ``scaled_column_optical_depth`` is ``column_tau``: ``tol`` up to THICK_COLUMN, then at most
     1e-3 x 10^(-(column - THICK_COLUMN) / THICK_COLUMN_DECADE), never below THICK_TOL_FLOOR (nor
-    looser than ``tol``: a tighter request is kept)."""
+    looser than ``tol``: a tighter request is kept). Continuous in the column for ``tol <= 1e-3``
+    (the default); a looser request jumps to 1e-3 past THICK_COLUMN."""
     if column_tau <= THICK_COLUMN:
         return float(tol)
     cap = 1e-3 * 10.0 ** (-(column_tau - THICK_COLUMN) / THICK_COLUMN_DECADE)

@@ -419,7 +419,7 @@ def test_sun_and_sky_solved_together_equal_the_separate_solves():
     torch.testing.assert_close(g_joint, g_alone, rtol=1e-6, atol=1e-9)
 
 
-def test_a_thick_column_gets_a_tighter_tolerance():
+def test_a_thick_column_gets_a_tighter_tolerance(monkeypatch):
     """GMRES stops on a relative residual that the bright upper cells dominate: through a tau-100
     slab (scaled column 48 at n = 4) a fixed 1e-3 ends 'converged' with the transmission far too
     dark (measured -76 %). The solve tightens its tolerance with the column (thick_column_tolerance),
@@ -459,12 +459,9 @@ def test_a_thick_column_gets_a_tighter_tolerance():
     assert solve["tol"] == pytest.approx(ordinates_module.THICK_TOL_FLOOR)
     for res, want in zip(default, ref, strict=True):
         assert abs(float(res.radiance[1, 1, 0]) / float(want) - 1) < 0.05, (float(res.radiance[1, 1, 0]), float(want))
-    original = ordinates_module.thick_column_tolerance
-    try:  # the failure the tightening is for
-        ordinates_module.thick_column_tolerance = lambda tol, column: tol
-        loose = radiances()
-    finally:
-        ordinates_module.thick_column_tolerance = original
+    monkeypatch.setattr(ordinates_module, "thick_column_tolerance", lambda tol, column: tol)
+    loose = radiances()  # the failure the tightening is for
+    monkeypatch.undo()
     assert float(loose[1].radiance[1, 1, 0]) / float(ref[1]) - 1 < -0.3
     thin = Medium(torch.tensor(10.0, dtype=D), 0.99, 0.85, "henyey_greenstein", 0.0)
     res = render(slab_grid(16, half=3.0, nxy=6, dtype=D), thin, sun, ConstantSky(torch.zeros(3, dtype=D)), cams[0],
