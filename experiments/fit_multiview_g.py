@@ -226,16 +226,35 @@ def montage(seed: int, sub: str = "fit") -> Path | None:
     return path
 
 
+def _csv_value(text: str):
+    """A value of an earlier table's row: bool, int, float or the string."""
+    if text in ("True", "False"):
+        return text == "True"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def table(sub: str = "fit") -> None:
-    rows = []
+    """The variant's rows from out/ (its multiview_g.json and truth_loss.json), merged into the rows
+    already in its docs/data table: a seed whose fit is not in this checkout's out/ keeps its row."""
+    path = ROOT / "docs" / "data" / ("fit_multiview_g.csv" if sub == "fit" else f"fit_multiview_g_{sub}.csv")
+    by_seed: dict[int, dict] = {}
+    if path.is_file():
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                by_seed[int(r["seed"])] = {k: _csv_value(v) for k, v in r.items() if v != ""}
     for p in sorted(OUT.glob(f"seed*/{sub}/multiview_g.json")):
         r = json.loads(p.read_text())
         t = p.with_name("truth_loss.json")
-        rows.append({**r, **({k: v for k, v in json.loads(t.read_text()).items() if "loss" in k} if t.is_file() else {})})
-    rows.sort(key=lambda r: r["seed"])
+        by_seed[int(r["seed"])] = {**r, **({k: v for k, v in json.loads(t.read_text()).items() if "loss" in k}
+                                          if t.is_file() else {})}
+    rows = [by_seed[k] for k in sorted(by_seed)]
     if not rows:
         return
-    path = ROOT / "docs" / "data" / ("fit_multiview_g.csv" if sub == "fit" else f"fit_multiview_g_{sub}.csv")
     fields = list(dict.fromkeys(k for r in rows for k in r))
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:

@@ -175,3 +175,31 @@ def test_two_views_fit_recovers_the_density_better_than_one():
         errs[n] = density_volume_error((s.centres, s.radii, s.densities), truth, float(s.extinction_scale), 6.0, 32)
     assert errs[2]["rel_rmse"] < 0.35 < 0.45 < errs[1]["rel_rmse"], errs
     assert errs[1]["rel_rmse"] - errs[2]["rel_rmse"] > 0.2, errs
+
+
+def test_three_views_raise_the_last_stage_angular_resolution():
+    """final_ordinates_n unset: one view keeps ordinates_n in the last stage, three views get at
+    least MULTIVIEW_FINAL_ORDINATES_N; an explicit final_ordinates_n and model = single win."""
+    from cloudfit.fit.setup import MULTIVIEW_FINAL_ORDINATES_N, final_render_settings
+    from forward.render import RenderSettings
+
+    base = RenderSettings(multiple_scattering="discrete_ordinates", sky_elements=6, ordinates_n=2)
+    assert final_render_settings(base, FitOptions(), 1).ordinates_n == 2
+    assert final_render_settings(base, FitOptions(), 2).ordinates_n == 2
+    assert final_render_settings(base, FitOptions(), 3).ordinates_n == MULTIVIEW_FINAL_ORDINATES_N == 4
+    assert final_render_settings(base, FitOptions(final_ordinates_n=3), 5).ordinates_n == 3
+    assert final_render_settings(RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=6),
+                                 FitOptions(), 3).ordinates_n == 6
+    assert final_render_settings(base, FitOptions(model="single"), 3) is base
+
+
+def test_a_three_view_fit_reports_its_last_stage_model():
+    """The driver passes its number of views to final_render_settings, and the report says which
+    model the last stage used."""
+    sd = random_cloud_scene(3, n_balls=4, size=20, resolution=16)
+    sd["camera"] = orbit_cameras(3, size=20, span_deg=180.0)
+    views = render_scene_views(sd)
+    opts = FitOptions(iters=[2, 2], levels=1, uncertainty=False, poor_fit_rmse=0, grow=False, prune=False)
+    r3 = fit(views, opts, progress=False)
+    assert r3.status.name == "max_iterations"
+    assert r3.info["final_model"] == dict(multiple_scattering="discrete_ordinates", ordinates_n=4, sky_elements=6)

@@ -135,7 +135,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     n_stages = options.levels + 1
     full_res = model.resolution
     coarse_settings = model.settings
-    final_settings = final_render_settings(coarse_settings, options)
+    final_settings = final_render_settings(coarse_settings, options, len(targets))
 
     def stage_level(s):
         return options.levels - s
@@ -489,6 +489,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     # final evaluation at full size and full grid
     final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res, info)
     set_settings(final_settings)
+    info["final_model"] = dict(multiple_scattering=final_settings.multiple_scattering,
+                               ordinates_n=int(final_settings.ordinates_n), sky_elements=int(final_settings.sky_elements))
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj = last_objective[0]
         final_params, u_star = final_obj.params, last_u

@@ -88,7 +88,8 @@ class FitOptions(Schema):
     ordinates_n: int = key(2, "discrete ordinates in a fit: angular resolution n (2 n^2 directions)", ge=2, le=16)
     final_ordinates_n: int | None = key(None, (
         "model = full: the discrete ordinates' n in the last (full-size) stage and the uncertainties (default: "
-        "ordinates_n)"), ge=2, le=16)
+        "ordinates_n for one or two views, at least 4 for three or more: there n = 2 ranks a thin low-g cloud above the "
+        "truth)"), ge=2, le=16)
     sky_elements: Literal[0, 6, 14, 18, 26] = key(6, (
         "model = full: sky elements lighting the cloud (0 = no sky light on the cloud; photos use the photo's median sky "
         "colour)"))

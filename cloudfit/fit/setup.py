@@ -50,14 +50,25 @@ def fit_render_settings(settings, options: FitOptions, sky):
                    ordinates_n=options.ordinates_n)
 
 
-def final_render_settings(settings, options: FitOptions):
+#: ``final_ordinates_n`` left unset and three or more views: the last stage's discrete ordinates n.
+#: On three-view Mitsuba targets with g free (docs/fitting.md, "g free from three views") the n = 2
+#: model ranked a thin low-g cloud above the truth on half of them, while n = 4-6 ranked the truth
+#: first; with this final stage and g started at the prior's mean the g errors fell from a median
+#: of -0.09 to a few hundredths. One view cannot see g well whatever n is, so it keeps the cheaper n.
+MULTIVIEW_FINAL_ORDINATES_N = 4
+
+
+def final_render_settings(settings, options: FitOptions, num_views: int = 1):
     """The last stage's settings: ``final_ms_method`` in place of ``ms_method`` (model = full);
     "auto" is resolved later, once, by ``pinned_auto_settings``; ``final_ordinates_n`` in place of
-    ``ordinates_n`` where given (coarse to fine in angular resolution)."""
+    ``ordinates_n`` where given (coarse to fine in angular resolution), else, with ``num_views`` >= 3,
+    at least ``MULTIVIEW_FINAL_ORDINATES_N``."""
     if options.model != "full":
         return settings
     if options.final_ordinates_n is not None:
         settings = dataclasses.replace(settings, ordinates_n=options.final_ordinates_n)
+    elif num_views >= 3:
+        settings = dataclasses.replace(settings, ordinates_n=max(settings.ordinates_n, MULTIVIEW_FINAL_ORDINATES_N))
     if options.final_ms_method == "same":
         return settings
     return dataclasses.replace(settings, multiple_scattering=options.final_ms_method, tolerance=options.tolerance)
