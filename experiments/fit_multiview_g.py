@@ -26,8 +26,8 @@ relative RMSE on 4x4 blocks against the target's own noise floor (two Mitsuba ha
     python experiments/fit_multiview_g.py render [seeds] [size] [spp_per_half]
     python experiments/fit_multiview_g.py fit [seeds] [key=value ...]   # FitOptions overrides, e.g. time_limit_s=600;
                                                    # sub=NAME: a variant's folder (default fit)
-    python experiments/fit_multiview_g.py truth [seeds] [NAME]  # the truth's and the fit's image loss under
-                                                   # the fit's model (n = 2) and n = 6 -> NAME/truth_loss.json
+    python experiments/fit_multiview_g.py truth [seeds] [NAME] [ns]  # the truth's and the fit's image loss under
+                                                   # ordinates n in ns (default 2,6) -> NAME/truth_loss.json
     python experiments/fit_multiview_g.py montage [seeds] [NAME]  # -> docs/img/multiview_g_seed<k>.png
     python experiments/fit_multiview_g.py table [NAME]  # -> docs/data/fit_multiview_g.csv (_NAME.csv)
 
@@ -301,8 +301,9 @@ def main() -> None:
             fit_cloud(s, overrides, sub)
     elif cmd == "truth":
         sub = sys.argv[3] if len(sys.argv) > 3 else "fit"
+        ns = tuple(int(n) for n in sys.argv[4].split(",")) if len(sys.argv) > 4 else (2, 6)
         for s in seeds:
-            truth_loss(s, sub)
+            truth_loss(s, sub, ns)
     elif cmd == "montage":
         sub = sys.argv[3] if len(sys.argv) > 3 else "fit"
         for s in seeds:
