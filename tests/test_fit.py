@@ -360,3 +360,23 @@ def test_thickness_starts_go_on_from_the_lowest_first_stage_image_loss():
         FitOptions(init_thickness_starts=[1.0, 0.0])
     with pytest.raises(Exception, match="init_thickness_starts"):
         FitOptions(init_thickness_starts=[])
+
+
+def test_max_balls_defaults_by_target_kind():
+    assert FitOptions().max_balls_for("render") == 24
+    assert FitOptions().max_balls_for("photo") == 48
+    assert FitOptions(max_balls=5).max_balls_for("photo") == 5
+    with pytest.raises(CloudfitInputError, match="max_balls"):
+        FitOptions(max_balls=0)
+
+
+@pytest.mark.skipif(not (PHOTOS / "ccsn_Cu-N083.jpg").is_file(), reason="shared photos not present")
+def test_a_photo_packs_up_to_its_own_ball_cap():
+    """Cu-N083 (four cumulus over half the frame) at 64 px needs more than 24 discs for 97 % of its
+    cloud mask: the photo default packs 32, an explicit max_balls = 24 stops at 24."""
+    from cloudfit.fit.setup import build_model, initial_state
+
+    target = load_target(PHOTOS / "ccsn_Cu-N083.jpg", max_size=64, kind="photo")
+    model, base, _ = build_model(target, FitOptions())
+    counts = [initial_state(target, model, base, opts)[2]["initial_balls"] for opts in (FitOptions(), FitOptions(max_balls=24))]
+    assert counts == [32, 24]

@@ -178,7 +178,7 @@ def initial_state(target: Target, model, base, options: FitOptions):
     depth = options.depth_km or (camera_depth(model.camera) if target.kind == "render" or target.scene_cfg is not None
                                  else options.photo_distance_km)
     c, r, d, discs = initial_balls(target.cloud, model.camera, depth, float(base.extinction_scale), target.alpha,
-                                   options.max_balls, options.init_coverage, options.min_radius_px)
+                                   options.max_balls_for(target.kind), options.init_coverage, options.min_radius_px)
     state = base.with_balls(c, r, d)
     info = dict(depth_km=depth, initial_balls=len(discs))
     return state, discs, info

@@ -57,11 +57,12 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
         u0 = obj.params.pack(state)
         view_loss = [v.image_only_loss(u0) for v in objective_views(obj)]
         order = sorted(order, key=lambda i: -view_loss[i])
+    max_balls = options.max_balls_for(target.kind)
     for vi in order:
         v_model, v_data, v_target = views[vi]
-        if not (options.grow and budget > 0 and state.num_balls < options.max_balls):
+        if not (options.grow and budget > 0 and state.num_balls < max_balls):
             break
-        n_new = min(budget, options.max_balls - state.num_balls)
+        n_new = min(budget, max_balls - state.num_balls)
         state, discs = _grow_on_view(state, v_model, v_data, v_target, n_new, options, density_scale)
         budget -= len(discs)
         if discs:
