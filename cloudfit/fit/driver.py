@@ -489,8 +489,10 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     # final evaluation at full size and full grid
     final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res, info)
     set_settings(final_settings)
+    ordinates = final_settings.multiple_scattering == "discrete_ordinates"
     info["final_model"] = dict(multiple_scattering=final_settings.multiple_scattering,
-                               ordinates_n=int(final_settings.ordinates_n), sky_elements=int(final_settings.sky_elements))
+                               ordinates_n=int(final_settings.ordinates_n) if ordinates else None,
+                               sky_elements=int(final_settings.sky_elements))
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj = last_objective[0]
         final_params, u_star = final_obj.params, last_u

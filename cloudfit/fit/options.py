@@ -26,8 +26,8 @@ DEFAULT_FREE_RENDER = ("centres", "radii", "densities", "g", "albedo")
 # albedo is not in the photo default: with single scattering the image is linear in albedo x exposure
 # gain, so with an unknown exposure the albedo is not identified (J^T J reports it as 'inf')
 DEFAULT_FREE_PHOTO = ("centres", "radii", "densities", "g", "sun", "exposure", "white_balance")
-#: ``max_balls`` defaults: a render's cloud and a photo's (the photos' fits reached 24 and stayed
-#: at 12-22 % cloud RMSE; 48 measured in docs/fitting.md, "Photos").
+#: ``max_balls`` defaults: a render's cloud and a photo's (three of the five shared photos' fits
+#: reached 24 at 12-22 % cloud RMSE; 48 measured in docs/fitting.md, "Photos").
 RENDER_MAX_BALLS = 24
 PHOTO_MAX_BALLS = 48
 
@@ -64,8 +64,8 @@ class FitOptions(Schema):
         "voxels along the longest axis at full size (default: the scene's density.resolution, 64 for photos)"), ge=8, le=512)
     dtype: Literal["float32", "float64"] = key("float32", "render precision")
     max_balls: int | None = key(None, (
-        "most balls of the initial packing and of growth (default: 24 for renders, 48 for photos: with 24 the photos' fits "
-        "reached the cap and left their cloud RMSE at 12-22 %, docs/fitting.md)"), ge=1, le=512)
+        "most balls of the initial packing and of growth (default: 24 for renders, 48 for photos: with 24 three of the five "
+        "shared photos' fits reached the cap at 12-22 % cloud RMSE, docs/fitting.md)"), ge=1, le=512)
     init_thickness_starts: list[Annotated[float, Field(gt=0.0)]] = key([3.0], (
         "density scales of the initial balls (x the density their cloud-mask alpha implies): the first stage runs from each, "
         "the fit goes on from the one with the lowest first-stage image loss (against the thin-cloud local minimum of one "

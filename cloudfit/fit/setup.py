@@ -51,10 +51,11 @@ def fit_render_settings(settings, options: FitOptions, sky):
 
 
 #: ``final_ordinates_n`` left unset and three or more views: the last stage's discrete ordinates n.
-#: On three-view Mitsuba targets with g free (docs/fitting.md, "g free from three views") the n = 2
-#: model ranked a thin low-g cloud above the truth on half of them, while n = 4-6 ranked the truth
-#: first; with this final stage and g started at the prior's mean the g errors fell from a median
-#: of -0.09 to a few hundredths. One view cannot see g well whatever n is, so it keeps the cheaper n.
+#: On the ten three-view Mitsuba targets with g free (docs/fitting.md, "g free from three views")
+#: the n = 2 model ranked the fitted thin, low-g cloud above the truth on four of eight, where n = 6
+#: ranked the truth first on all eight; with this final stage and g started at the prior's mean the
+#: median g error went from -0.09 to +0.015 (|error| 0.014-0.081). Measured with three views only;
+#: one or two keep the cheaper n.
 MULTIVIEW_FINAL_ORDINATES_N = 4
 
 
