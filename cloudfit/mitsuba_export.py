@@ -9,8 +9,14 @@ Mapping (every item checked against the renderer by ``tests/test_mitsuba_oracle.
   at sharp edges);
 * sun: ``directional`` with ``direction = -sun.direction`` (Mitsuba gives the direction light
   travels) and ``irradiance`` = the sun's irradiance on a plane normal to the beam;
-* constant sky: ``constant`` with the sky radiance (a separate ground radiance cannot be expressed
-  by a ``constant`` emitter and is refused);
+* sky: a ``ConstantSky`` without a separate ground radiance as ``constant``; any other sky (the
+  atmosphere's, or a constant sky with its own ground radiance) as an ``envmap`` of
+  ``sky.radiance`` sampled at the pixel centres of an equirectangular image
+  (``cloudfit.sky_export``'s convention, Blender's: z up, the centre column looking along +x,
+  azimuth decreasing to the right) with ``to_world`` = ``ENVMAP_TO_WORLD``, the rotation that
+  takes Mitsuba's y-up envmap frame (u = 0 looking along -z, u = 1/4 along +x) onto it: local x ->
+  world y, local y -> world z, local z -> world x. The sun's disc is not in the map (the sun is the
+  ``directional`` emitter);
 * cloud: a ``cube`` with a ``null`` BSDF around the grid box, whose interior is a ``heterogeneous``
   medium: ``sigma_t`` = a ``gridvolume`` of the density (trilinear; its ``to_world`` maps the unit
   cube onto the grid box, so voxel centres sit where cloudfit puts them) times ``scale`` =
@@ -22,8 +28,10 @@ Mapping (every item checked against the renderer by ``tests/test_mitsuba_oracle.
   ``rr_depth`` large by default: Mitsuba's default Russian roulette leaves fireflies at albedo 0.99.
 
 Differences that remain: Mitsuba clamps the grid lookup at the box faces where cloudfit's field
-falls to zero over the outermost half voxel (clouds with an empty margin are unaffected), and the
-atmosphere's sky (sky.model = "atmosphere") is not exported.
+falls to zero over the outermost half voxel (clouds with an empty margin are unaffected); the
+envmap is bilinear between its pixels (``ENVMAP_SIZE``: 0.35 degrees, far finer than the sky's
+structure, but a constant sky's sharp horizon is spread over one pixel row); and Mitsuba has no air
+between the cloud and the camera, so compare with ``RenderSettings.aerial_perspective = False``.
 """
 
 from __future__ import annotations
@@ -38,6 +46,9 @@ from cloudfit.errors import CloudfitInputError
 
 TABPHASE_NODES = 4097
 DEFAULT_RR_DEPTH = 1_000_000
+ENVMAP_SIZE = (1024, 512)  # (width, height) of an exported sky
+# Mitsuba's envmap frame (y up, u = 0 towards -z, u = 1/4 towards +x) -> cloudfit's equirectangular one
+ENVMAP_TO_WORLD = ((0.0, 0.0, 1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
 def _np(x) -> np.ndarray:
@@ -107,27 +118,58 @@ def phase_dict(medium) -> dict:
     return {"type": "tabphase", "values": ", ".join(f"{v:.10g}" for v in values)}
 
 
+def envmap_image(sky, width: int = ENVMAP_SIZE[0], height: int = ENVMAP_SIZE[1]) -> np.ndarray:
+    """``sky.radiance`` at the pixel centres of a (height, width, 3) float32 equirectangular image
+    (``cloudfit.sky_export.equirect_directions``; with ``ENVMAP_TO_WORLD`` it is Mitsuba's envmap).
+    Radiance must be finite and non-negative."""
+    from cloudfit.sky_export import equirect_directions
+    from forward.sky_light import as_radiance_function
+
+    try:
+        radiance = as_radiance_function(sky)
+    except TypeError:
+        raise CloudfitInputError("the sky cannot be exported to Mitsuba", key="sky",
+                                 expected="a ConstantSky or a sky with radiance(directions)",
+                                 got=type(sky).__name__) from None
+    ref = getattr(sky, "sun_direction", None)
+    dtype = ref.dtype if torch.is_tensor(ref) else torch.float64
+    device = ref.device if torch.is_tensor(ref) else None
+    dirs = equirect_directions(int(width), int(height), dtype=dtype, device=device)
+    with torch.no_grad():
+        img = _np(radiance(dirs.reshape(-1, 3))).reshape(int(height), int(width), -1)
+    if img.shape[-1] != 3 or not np.all(np.isfinite(img)) or img.min() < 0:
+        raise CloudfitInputError("the sky's radiance cannot be exported", key="sky",
+                                 expected="finite, non-negative RGB", got=f"shape {img.shape}, min {np.nanmin(img):.3g}")
+    return img.astype(np.float32)
+
+
+def sky_dict(sky, mi) -> dict:
+    """The sky as a Mitsuba emitter dict: ``constant`` for a ``ConstantSky`` without its own ground
+    radiance, else an ``envmap`` of ``envmap_image(sky)``."""
+    from forward.lights import ConstantSky
+
+    if isinstance(sky, ConstantSky) and (sky.ground_radiance is None
+                                         or np.allclose(_np(sky.ground_radiance), _np(sky.radiance))):
+        return {"type": "constant", "radiance": {"type": "rgb", "value": _np(sky.radiance).reshape(3).tolist()}}
+    return {"type": "envmap", "bitmap": mi.Bitmap(envmap_image(sky)),
+            "to_world": mi.ScalarTransform4f([list(r) for r in ENVMAP_TO_WORLD])}
+
+
 def scene_dict(grid, medium, sun, sky, camera, spp: int = 64, max_depth: int = -1,
                rr_depth: int = DEFAULT_RR_DEPTH, mi=None) -> dict:
     """A Mitsuba 3 scene dict (see the module docstring) for ``mi.load_dict``.
 
     Args:
         grid: ``forward.grid.DensityGrid`` (density, dimensionless) on its box (km).
-        medium: ``forward.lights.Medium``; sun: ``Sun``; sky: ``ConstantSky``; camera: ``PinholeCamera``.
+        medium: ``forward.lights.Medium``; sun: ``Sun``; sky: ``ConstantSky`` or any sky with
+            ``radiance(directions)`` (``sky_dict``); camera: ``PinholeCamera``.
         spp: samples per pixel of the sampler.
         max_depth: volpath's longest path (-1 unlimited, 2 = single scattering only).
         rr_depth: depth at which Russian roulette starts (large = off).
         mi: the mitsuba module with a variant set (default: ``mitsuba_module()``).
     """
-    from forward.lights import ConstantSky
-
     mi = mi or mitsuba_module()
-    if not isinstance(sky, ConstantSky):
-        raise CloudfitInputError("only a constant sky can be exported to Mitsuba", key="sky.model",
-                                 expected="constant", got=type(sky).__name__)
-    if sky.ground_radiance is not None and not np.allclose(_np(sky.ground_radiance), _np(sky.radiance)):
-        raise CloudfitInputError("a separate ground radiance cannot be exported to Mitsuba", key="sky.ground_radiance",
-                                 expected="None (same as the sky)", got=_np(sky.ground_radiance).tolist())
+    sky_emitter = sky_dict(sky, mi)
     T = mi.ScalarTransform4f
     spec = grid.spec
     lo, hi = np.array(spec.lower), np.array(spec.upper)
@@ -160,7 +202,7 @@ def scene_dict(grid, medium, sun, sky, camera, spp: int = 64, max_depth: int = -
         },
         "sun": {"type": "directional", "direction": (-sun_dir).tolist(),
                 "irradiance": {"type": "rgb", "value": _np(sun.irradiance).reshape(3).tolist()}},
-        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": _np(sky.radiance).reshape(3).tolist()}},
+        "sky": sky_emitter,
         "cloud": {"type": "cube", "to_world": T().translate(centre.tolist()).scale(half.tolist()),
                   "bsdf": {"type": "null"}, "interior": med},
     }

@@ -106,13 +106,69 @@ def test_multiple_scattering_monte_carlo_matches_mitsuba():
     assert float(np.median(np.abs(z))) < 1.5 and float((np.abs(z) > 4).mean()) < 0.05
 
 
+def _sky_only(sky, cam, spp=16):
+    """Mitsuba's image of the sky alone (the exported scene without its cloud)."""
+    from cloudfit.mitsuba_export import mitsuba_module
+
+    m = mitsuba_module()
+    grid, _, sun = _scene()
+    med = Medium(torch.tensor(8.0, dtype=D), 0.9, 0.7, "henyey_greenstein", 0.0)
+    d = scene_dict(grid, med, Sun(sun.direction, torch.zeros(3, dtype=D)), sky, cam, spp=spp, mi=m)
+    del d["cloud"]
+    return np.asarray(m.render(m.load_dict(d), spp=spp, seed=0), dtype=np.float64)[..., :3]
+
+
+def test_atmosphere_sky_exports_as_a_rotated_envmap():
+    """The atmosphere's sky as a Mitsuba envmap: each pixel of Mitsuba's image of the sky alone is
+    cloudfit's ``sky.radiance`` towards it (within the pixel's footprint and the map's bilinear
+    lookup); the same image mirrored, or the sun's azimuth moved by 90 degrees, does not match."""
+    from forward.atmosphere import AtmosphereSky
+    from forward.lights import direction_from_angles
+
+    sun_dir = direction_from_angles(torch.tensor(20.0, dtype=D), torch.tensor(35.0, dtype=D))
+    sky = AtmosphereSky(sun_dir, altitude_km=1.0, ground_albedo=torch.tensor(0.1, dtype=D))
+    # looking 26 degrees to the left of the sun's azimuth, down over the horizon: the aureole, the
+    # blue sky and the ground are all in the frame, and none of them is left-right symmetric
+    look = direction_from_angles(torch.tensor(6.0, dtype=D), torch.tensor(35.0 + 26.0, dtype=D))
+    cam = PinholeCamera(torch.zeros(3, dtype=D), look, torch.tensor([0.0, 0.0, 1.0], dtype=D), 70.0, 40, 30)
+    mit = _sky_only(sky, cam)
+    _, dirs = cam.generate_rays()
+    ours = sky.radiance(dirs).numpy()
+    rel = (np.abs(mit - ours) / ours).max(-1)
+    # away from the horizon, whose sharp edge a pixel's footprint straddles (one pixel is 2.3 deg)
+    clear = np.abs(dirs[..., 2].numpy()) > np.sin(np.radians(3.0))
+    assert float(np.median(rel[clear])) < 0.01 and float(np.quantile(rel[clear], 0.95)) < 0.05
+
+    def worst(img):  # the 99th percentile of the relative difference: the aureole's pixels
+        return float(np.quantile((np.abs(img - ours) / ours).max(-1)[clear], 0.99))
+
+    assert worst(mit) < 0.1
+    assert worst(mit[:, ::-1]) > 0.2
+    rotated = AtmosphereSky(direction_from_angles(torch.tensor(20.0, dtype=D), torch.tensor(35.0 + 90.0, dtype=D)),
+                            altitude_km=1.0, ground_albedo=torch.tensor(0.1, dtype=D))
+    assert worst(_sky_only(rotated, cam)) > 0.2
+
+
+def test_constant_sky_with_its_own_ground_exports_as_an_envmap():
+    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D), torch.tensor([0.05, 0.04, 0.03], dtype=D))
+    cam = PinholeCamera(torch.zeros(3, dtype=D), torch.tensor([1.0, 0.0, 0.0], dtype=D),
+                        torch.tensor([0.0, 0.0, 1.0], dtype=D), 60.0, 16, 16)
+    mit = _sky_only(sky, cam)
+    np.testing.assert_allclose(mit[:6], np.broadcast_to([0.2, 0.3, 0.5], mit[:6].shape), rtol=1e-3)
+    np.testing.assert_allclose(mit[-6:], np.broadcast_to([0.05, 0.04, 0.03], mit[-6:].shape), rtol=1e-3)
+
+
 def test_exporter_refuses_what_it_cannot_express():
     from cloudfit.errors import CloudfitInputError
 
     grid, cam, sun = _scene()
     med = Medium(torch.tensor(8.0, dtype=D), 0.9, 0.7, "henyey_greenstein", 0.0)
-    sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D), torch.tensor([0.1, 0.1, 0.1], dtype=D))
-    with pytest.raises(CloudfitInputError, match="ground radiance"):
-        scene_dict(grid, med, sun, sky, cam)
-    with pytest.raises(CloudfitInputError, match="constant sky"):
+    with pytest.raises(CloudfitInputError, match="cannot be exported"):
         scene_dict(grid, med, sun, object(), cam)
+
+    class NegativeSky:
+        def radiance(self, directions):
+            return -torch.ones(*directions.shape[:-1], 3, dtype=directions.dtype)
+
+    with pytest.raises(CloudfitInputError, match="non-negative"):
+        scene_dict(grid, med, sun, NegativeSky(), cam)
