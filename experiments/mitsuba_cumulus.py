@@ -7,6 +7,9 @@ rerun with the same passes and spp.
     python experiments/mitsuba_cumulus.py [passes] [spp]       # sun only -> docs/data/mitsuba_cumulus.csv
     python experiments/mitsuba_cumulus.py [passes] [spp] sky   # sun + the preset's constant sky, 26
                                                                # sky elements -> mitsuba_cumulus_sky.csv
+    python experiments/mitsuba_cumulus.py [passes] [spp] atmosphere   # the atmosphere's sun and sky
+        # (sky.model = "atmosphere", Mitsuba: an envmap of it), no air between cloud and camera
+        # (aerial_perspective off: Mitsuba has none), 26 sky elements -> mitsuba_cumulus_atmosphere.csv
 
 cloudfit runs on THREADS torch threads (environment, default 1), each method once to warm up and
 then timed; for the ordinates also forward + backward (gradients of the image sum in the
@@ -50,14 +53,22 @@ def blocks(img, b=4):
 def main() -> None:
     passes = int(sys.argv[1]) if len(sys.argv) > 1 else 4
     spp = int(sys.argv[2]) if len(sys.argv) > 2 else 128
-    with_sky = len(sys.argv) > 3 and sys.argv[3] == "sky"
+    mode = sys.argv[3] if len(sys.argv) > 3 else "sun"
+    if mode not in ("sun", "sky", "atmosphere"):
+        raise SystemExit(f"mitsuba_cumulus.py: the third argument must be sky or atmosphere, got {mode!r}")
+    with_sky = mode != "sun"
     threads = int(os.environ.get("THREADS", "1"))
     torch.set_num_threads(threads)
-    sc = build_scene(parse_scene(preset("cumulus")))
+    cfg = preset("cumulus")
+    if mode == "atmosphere":
+        cfg["sky"] = {"model": "atmosphere"}
+        cfg["render"] = dict(cfg.get("render", {}), aerial_perspective=False)
+    sc = build_scene(parse_scene(cfg))
     sky = sc.sky if with_sky else ConstantSky(torch.zeros(3, dtype=sc.density.values.dtype))
     mi = mitsuba_module()
     variant = mi.variant()
-    cache = ROOT / "out" / f"mitsuba_cumulus_{passes}x{spp}{'_sky' if with_sky else ''}.npz"
+    suffix = {"sun": "", "sky": "_sky", "atmosphere": "_atmosphere"}[mode]
+    cache = ROOT / "out" / f"mitsuba_cumulus_{passes}x{spp}{suffix}.npz"
     if cache.is_file():  # the reference of an earlier run (same scene, passes and spp)
         z = np.load(cache)
         runs, t_mi = list(z["runs"]), float(z["seconds"])
@@ -117,7 +128,7 @@ def main() -> None:
                          mitsuba_spp=spp * passes,
                          mitsuba_seconds=round(t_mi, 1), mitsuba_variant=variant))
         print(rows[-1], flush=True)
-    out = OUT.with_name("mitsuba_cumulus_sky.csv") if with_sky else OUT
+    out = OUT.with_name(f"mitsuba_cumulus{suffix}.csv")
     OUT.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

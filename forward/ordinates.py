@@ -60,6 +60,49 @@ def quadrature(n: int, dtype=torch.float64, device=None) -> tuple[torch.Tensor, 
     return dirs, weights
 
 
+#: sub-directions per quadrature cell (a side x side midpoint grid, uniform in solid angle) over
+#: which the sky's radiance entering the grid is averaged (``quadrature_cells``)
+BOUNDARY_CELL_SIDE = 8
+
+
+def quadrature_cells(n: int, side: int = BOUNDARY_CELL_SIDE, dtype=torch.float64, device=None) -> torch.Tensor:
+    """The solid-angle cell of each direction of ``quadrature(n)``, as (K, side^2, 3) unit
+    directions uniform in solid angle within it: cosines in the Gauss cell [e_i, e_i + w_i]
+    (e_0 = -1, so the horizon mu = 0 is a cell edge for even n and for every n the cells tile
+    [-1, 1]), azimuths in the node's sector of 2 pi / (2 n). Each cell's solid angle is its
+    direction's weight, so the mean of a radiance over a cell times the weight is its exact integral
+    over the cell up to the midpoint rule."""
+    mu_t, w_t = _gauss_legendre(int(n))
+    edges = [-1.0]
+    for w_i in w_t:
+        edges.append(edges[-1] + w_i)
+    lo = torch.tensor(edges[:-1], dtype=dtype, device=device)
+    width = torch.tensor(w_t, dtype=dtype, device=device)
+    t = (torch.arange(side, dtype=dtype, device=device) + 0.5) / side  # (side,) midpoints in [0, 1]
+    mu = (lo[:, None] + width[:, None] * t[None, :]).clamp(-1.0, 1.0)  # (n, side)
+    n_phi = 2 * int(n)
+    dphi = 2 * math.pi / n_phi
+    phi = (torch.arange(n_phi, dtype=dtype, device=device)[:, None] + t[None, :]) * dphi  # (2n, side)
+    s = torch.sqrt((1 - mu * mu).clamp_min(0.0))
+    # (n, 2n, side_mu, side_phi, 3), the node order of ``quadrature``: cosine-major, then azimuth
+    d = torch.stack([s[:, None, :, None] * torch.cos(phi)[None, :, None, :],
+                     s[:, None, :, None] * torch.sin(phi)[None, :, None, :],
+                     mu[:, None, :, None].expand(-1, n_phi, -1, side)], -1)
+    return d.reshape(int(n) * n_phi, side * side, 3)
+
+
+def boundary_source(boundary_radiance, n: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """(K, J) radiance entering the grid along each direction of ``quadrature(n)``: the mean of
+    ``boundary_radiance`` (directions (P, 3) towards the sky -> (P, J)) over the direction's
+    solid-angle cell (``quadrature_cells``), looking back along it. Point samples at the K nodes
+    miss the bright horizon and the sun's aureole of the atmosphere's sky: over the sphere, the
+    cumulus preset's atmosphere sky integrated by the nodes was 15 % (n = 4) and 12 % (n = 6) below
+    its integral over the cells (red; blue 13 % and 8 %)."""
+    cells = quadrature_cells(n, dtype=dtype, device=device)  # (K, S, 3)
+    K, S = cells.shape[:2]
+    return boundary_radiance(-cells.reshape(K * S, 3)).to(dtype).reshape(K, S, -1).mean(1)
+
+
 def real_spherical_harmonics(l_max: int, dirs: torch.Tensor) -> torch.Tensor:
     """Orthonormal real spherical harmonics Y_lm of the unit vectors ``dirs`` (..., 3), degree
     0..l_max, m = -l..l in that order: (..., (l_max + 1)^2). The addition theorem holds:
@@ -357,8 +400,10 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
             scatterers see it, or None (no beam).
         sun_direction: (3,) towards the sun.
         n: angular resolution (n cosines x 2n azimuths, spherical harmonics to degree n - 1).
-        boundary_radiance: callable(directions (K, 3) towards the sky) -> (K, J) radiance entering the
-            grid, or None (no sky).
+        boundary_radiance: callable(directions (P, 3) towards the sky) -> (P, J) radiance entering the
+            grid, or None (no sky); each quadrature direction takes its mean over the direction's
+            solid-angle cell (``quadrature_cells``), so a sky whose radiance varies within a cell
+            (the sun's aureole, the horizon) enters with its cell's energy, not a point sample's.
         tol: GMRES's relative tolerance, tightened where a column is optically thick
             (``thick_column_tolerance``; info: ``tol_requested``, ``tol`` used).
     Returns:
@@ -378,7 +423,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     dirs, w = quadrature(n, dtype=dtype, device=device)
     bc: torch.Tensor | None = None
     if boundary_radiance is not None:
-        bc = boundary_radiance(-dirs).to(dtype).t().contiguous()  # (J, K): light travelling along dirs
+        bc = boundary_source(boundary_radiance, n, dtype, device).t().contiguous()  # (J, K)
     C = (scaled_sun_transmittance is not None) + (0 if bc is None else bc.shape[0])  # channels solved
     # per direction and cell: the sweep's e, A, B (kept), about 6 transient planes' worth and, per
     # channel, a direction group's source and radiance held whole (2); per channel, harmonic and

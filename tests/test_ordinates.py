@@ -479,3 +479,30 @@ def test_thick_column_tolerance_is_continuous_and_keeps_tighter_requests():
     assert thick_column_tolerance(1e-7, 1e4) == 1e-7  # a tighter request (the uncertainties') is kept
     assert thick_column_tolerance(1e-7, 5.0) == 1e-7
 
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 6])
+def test_sky_enters_with_its_cells_energy(n):
+    """The radiance entering along each direction is the sky's mean over the direction's cell, so a
+    narrow bright feature between the nodes (a 25-degree cap, like the sun's aureole) enters with
+    its energy; point samples at the nodes were 48 % low at n = 2 for this sky."""
+    from forward.ordinates import boundary_source, quadrature, quadrature_cells
+
+    axis = torch.tensor([0.3, -0.2, 0.75], dtype=torch.float64)
+    axis = axis / axis.norm()
+    cos_cap = math.cos(math.radians(25.0))
+
+    def sky(d):
+        return (0.05 + (d @ axis > cos_cap).double())[:, None]
+
+    exact = 0.05 * 4 * math.pi + 2 * math.pi * (1 - cos_cap)
+    dirs, w = quadrature(n)
+    assert abs(float((w * boundary_source(sky, n)[:, 0]).sum()) / exact - 1) < 0.015
+    if n == 2:
+        assert abs(float((w * sky(-dirs)[:, 0]).sum()) / exact - 1) > 0.3
+    cells = quadrature_cells(n)
+    assert cells.shape == (2 * n * n, 64, 3)
+    torch.testing.assert_close(cells.norm(dim=-1), torch.ones(cells.shape[:2], dtype=torch.float64))
+    # each cell belongs to its node: the node is the nearest to the cell's mean direction
+    mean = cells.mean(1)
+    assert torch.equal((mean @ dirs.T).argmax(1), torch.arange(dirs.shape[0]))
