@@ -139,6 +139,26 @@ def test_resume_ends_where_uninterrupted_fit_ends(tmp_path, solver):
     assert not (tmp_path / "run" / "checkpoint.pt").exists()  # removed once the fit is complete
 
 
+def test_final_structure_rounds_grow_at_full_size_and_resume(tmp_path):
+    """``final_structure_rounds``: after the full-size stage a prune/grow round at full size, and the
+    stage again from the changed balls; a fit killed in that second pass resumes to the same end."""
+    target = tiny_target(3, n=6, size=32, res=24)
+    opts = quick(iters=[8, 8], max_balls=12, final_structure_rounds=1)
+    plain = fit(target, quick(iters=[8, 8], max_balls=12), progress=False)
+    ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
+    last = [e for e in ref.structure if e["stage"] == 1 and e["action"] in ("prune", "grow")]
+    assert last, ref.structure  # the round at full size changed the balls (measured: 2 -> 1 -> 2)
+    assert ref.iterations == plain.iterations + 8 == 24
+    assert ref.info["final_structure_rounds"] == 1
+    assert [h["stage"] for h in ref.history[-16:]] == [1] * 16
+    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=20)
+    assert len(killed.history) < len(ref.history)
+    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
+    assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
+    for k in ("centres", "radii", "densities", "g", "albedo"):
+        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+
+
 def test_cli_render_target_outputs(tmp_path):
     """cloudfit render -> cloudfit fit TARGET --scene -> fitted_scene.toml renders again."""
     import tomli_w

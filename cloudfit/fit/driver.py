@@ -352,6 +352,33 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                         f"image loss of {[t['scale'] for t in trials]}"))
         return states[best]
 
+    def final_round(st) -> bool:
+        """A prune/grow round at full size after the last stage (``final_structure_rounds``; the count
+        done is in ``info`` and so in the checkpoint). True, with ``state`` replaced, where it changed
+        the balls and the time limit leaves room for the last stage once more."""
+        nonlocal state
+        done = int(info.get("final_structure_rounds", 0))
+        if done >= options.final_structure_rounds:
+            return False
+        last = n_stages - 1
+        if time_limit is not None and elapsed() + (elapsed() - stage_t0) > time_limit:
+            info["final_structure_rounds_skipped"] = "the time limit would be passed"
+            return False
+        n_log = len(structure)
+        level = stage_level(last)
+        new_state = structure_round(st, model, levels_data[level],
+                                    lambda s: objective_for(s, FitParameters.for_state(stage_free(last), s, **param_kw), last),
+                                    options, target, structure, last,
+                                    [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)],
+                                    density_scale=float(info.get("thickness_starts", {}).get(
+                                        "chosen", options.init_thickness_starts[0])))
+        info["final_structure_rounds"] = done + 1
+        if not any(e.get("action") in ("prune", "grow") for e in structure[n_log:]):
+            return False
+        state = new_state
+        checkpoint(last, 0, state, None, None, None, None)
+        return True
+
     try:
         stage = start_stage
         while stage < n_stages:
@@ -459,6 +486,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     continue
                 info["g_hold"].update(held=False, value=info["g_hold"]["g_at_end_of_free_stage"],
                                       rerun="skipped: the time limit would be passed")
+            if stage == n_stages - 1 and (options.prune or options.grow) and final_round(state):
+                continue  # the full-size stage again, from the new balls
             if converged and stage == n_stages - 1:
                 status = FitStatus.converged
             if stage == 0 and n_stages > 1 and len(options.init_thickness_starts) > 1:

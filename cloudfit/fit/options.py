@@ -145,6 +145,10 @@ class FitOptions(Schema):
     grow_min_px: float = key(2.0, "a new ball needs an under-covered disc of at least this radius", unit="px", ge=0.5)
     grow_residual: float = key(0.15, (
         "also grow where the local |luminance error| exceeds this x the median cloud luminance (0 = off)"), ge=0.0)
+    final_structure_rounds: int = key(0, (
+        "after the full-size stage, this many more prune/grow rounds at full size, each followed by the full-size stage again "
+        "from where it ended (only where the round changed the balls); the coarse stages' rounds see the cloud at 1/2 and "
+        "1/4 size"), ge=0, le=8)
     reg_weight: float = key(1e-9, "ridge weight on the unconstrained vector's change", ge=0.0)
     checkpoint_every: int = key(10, "checkpoint every this many iterations (0 = only at stage ends)", ge=0)
     time_limit_s: float = key(900.0, "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)",
