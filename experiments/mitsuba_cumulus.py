@@ -55,7 +55,7 @@ def main() -> None:
     spp = int(sys.argv[2]) if len(sys.argv) > 2 else 128
     mode = sys.argv[3] if len(sys.argv) > 3 else "sun"
     if mode not in ("sun", "sky", "atmosphere"):
-        raise SystemExit(f"mitsuba_cumulus.py: the third argument must be sky or atmosphere, got {mode!r}")
+        raise SystemExit(f"mitsuba_cumulus.py: the third argument must be sun, sky or atmosphere, got {mode!r}")
     with_sky = mode != "sun"
     threads = int(os.environ.get("THREADS", "1"))
     torch.set_num_threads(threads)

@@ -149,7 +149,8 @@ def test_final_structure_rounds_grow_at_full_size_and_resume(tmp_path):
     last = [e for e in ref.structure if e["stage"] == 1 and e["action"] in ("prune", "grow")]
     assert last, ref.structure  # the round at full size changed the balls (measured: 2 -> 1 -> 2)
     assert ref.iterations == plain.iterations + 8 == 24
-    assert ref.info["final_structure_rounds"] == 1
+    rec = ref.info["final_structure_rounds"]
+    assert rec["done"] == 1 and rec["best"]["pass_index"] == 1  # the second pass fitted better here
     assert [h["stage"] for h in ref.history[-16:]] == [1] * 16
     killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=20)
     assert len(killed.history) < len(ref.history)
@@ -157,6 +158,23 @@ def test_final_structure_rounds_grow_at_full_size_and_resume(tmp_path):
     assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
     for k in ("centres", "radii", "densities", "g", "albedo"):
         np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+
+
+def test_final_structure_rounds_keep_the_best_pass():
+    """Where the passes after the rounds end with a higher image loss than the first (measured on
+    this target: 3.377e-4, then 3.401e-4 and 3.380e-4 with a fifth ball), the first pass's cloud is
+    the result, the same as without the rounds."""
+    target = tiny_target(5, n=6, size=32, res=24)
+    plain = fit(target, quick(iters=[8, 8], max_balls=12), progress=False)
+    res = fit(target, quick(iters=[8, 8], max_balls=12, final_structure_rounds=2), progress=False)
+    rec = res.info["final_structure_rounds"]
+    assert rec["done"] == 2 and len(rec["passes"]) == 3 and rec["best"]["pass_index"] == 0
+    assert "state" not in rec["best"]
+    assert any(e["action"] == "kept an earlier pass" for e in res.structure)
+    assert res.num_balls == plain.num_balls
+    for k in ("centres", "radii", "densities", "g", "albedo"):
+        np.testing.assert_allclose(getattr(res.state, k).numpy(), getattr(plain.state, k).numpy(), rtol=1e-9, atol=1e-12)
+    assert res.loss == pytest.approx(plain.loss, rel=1e-9)
 
 
 def test_cli_render_target_outputs(tmp_path):

@@ -149,6 +149,29 @@ def test_atmosphere_sky_exports_as_a_rotated_envmap():
     assert worst(_sky_only(rotated, cam)) > 0.2
 
 
+def test_envmap_rows_sit_where_mitsuba_looks_them_up():
+    """A sky linear in elevation, on a coarse 64 x 32 map, looked up by Mitsuba at 70 and -40 deg:
+    exact (bilinear in a linear pattern) only if the rows sit at Mitsuba's lookup elevations (the
+    pixel-centre rows of sky_export were 1.8 % off at 70 deg)."""
+    from cloudfit.mitsuba_export import ENVMAP_TO_WORLD, envmap_image, mitsuba_module
+
+    m = mitsuba_module()
+    T = m.ScalarTransform4f
+
+    def sky(d):
+        return (2.0 + torch.asin(d[..., 2:3].clamp(-1, 1))).expand(*d.shape[:-1], 3)
+
+    env = {"type": "envmap", "bitmap": m.Bitmap(envmap_image(sky, 64, 32)), "to_world": T([list(r) for r in ENVMAP_TO_WORLD])}
+    for el in (70.0, -40.0):
+        z = np.tan(np.radians(el)) * np.hypot(0.3, 0.2)
+        scene = m.load_dict({"type": "scene", "integrator": {"type": "path"}, "env": env, "sensor": {
+            "type": "perspective", "fov": 0.5, "to_world": T().look_at(origin=[0, 0, 0], target=[0.3, 0.2, z], up=[0, 0, 1]),
+            "film": {"type": "hdrfilm", "width": 1, "height": 1, "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 4}}})
+        got = float(np.asarray(m.render(scene))[0, 0, 0])
+        assert got == pytest.approx(2.0 + np.radians(el), rel=3e-3), el
+
+
 def test_constant_sky_with_its_own_ground_exports_as_an_envmap():
     sky = ConstantSky(torch.tensor([0.2, 0.3, 0.5], dtype=D), torch.tensor([0.05, 0.04, 0.03], dtype=D))
     cam = PinholeCamera(torch.zeros(3, dtype=D), torch.tensor([1.0, 0.0, 0.0], dtype=D),

@@ -500,6 +500,11 @@ def test_sky_enters_with_its_cells_energy(n):
     assert abs(float((w * boundary_source(sky, n)[:, 0]).sum()) / exact - 1) < 0.015
     if n == 2:
         assert abs(float((w * sky(-dirs)[:, 0]).sum()) / exact - 1) > 0.3
+    # direction by direction: a smooth sky enters along d with its radiance looking back, towards -d
+    # (a sky of radiance 1 + d . a would enter with 1 - d . a the other way round)
+    a = torch.tensor([0.2, -0.3, 0.4], dtype=torch.float64)
+    torch.testing.assert_close(boundary_source(lambda d: (1.0 + d @ a)[:, None], n)[:, 0], 1.0 - dirs @ a,
+                               atol=0.1, rtol=0.0)  # the cells' centroids are not the nodes (n = 2: 0.07)
     cells = quadrature_cells(n)
     assert cells.shape == (2 * n * n, 64, 3)
     torch.testing.assert_close(cells.norm(dim=-1), torch.ones(cells.shape[:2], dtype=torch.float64))

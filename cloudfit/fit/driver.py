@@ -353,28 +353,52 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         return states[best]
 
     def final_round(st) -> bool:
-        """A prune/grow round at full size after the last stage (``final_structure_rounds``; the count
-        done is in ``info`` and so in the checkpoint). True, with ``state`` replaced, where it changed
-        the balls and the time limit leaves room for the last stage once more."""
+        """After a pass of the last stage (``final_structure_rounds``): keep the pass with the lowest
+        image loss so far, then, while rounds are left and the time limit leaves room for the round
+        and one more pass, a prune/grow round at full size. True, with ``state`` replaced, where the
+        round changed the balls (the last stage is then run again from them). When no round follows,
+        ``state`` becomes the best pass's (a round whose balls did not pay is undone). What was done
+        is in ``info["final_structure_rounds"]``, so in the checkpoint and the report."""
         nonlocal state
-        done = int(info.get("final_structure_rounds", 0))
-        if done >= options.final_structure_rounds:
-            return False
         last = n_stages - 1
-        if time_limit is not None and elapsed() + (elapsed() - stage_t0) > time_limit:
-            info["final_structure_rounds_skipped"] = "the time limit would be passed"
+        rec = info.setdefault("final_structure_rounds", dict(done=0, passes=[]))
+        loss_now = image_loss(st, last)
+        rec["passes"].append(dict(balls=st.num_balls, image_loss=loss_now))
+        best = rec.get("best")
+        if best is None or loss_now < best["image_loss"]:
+            best = rec["best"] = dict(image_loss=loss_now, pass_index=len(rec["passes"]) - 1, state=st.to_json())
+
+        def keep_best(why: str) -> bool:
+            nonlocal state, last_objective, last_u
+            if best["pass_index"] != len(rec["passes"]) - 1:
+                state = CloudState.from_json(best["state"])
+                last_objective, last_u = None, None  # the final evaluation starts from this state
+                structure.append(dict(stage=last, action="kept an earlier pass", balls=state.num_balls,
+                                      criterion=f"pass {best['pass_index']} of the full-size stage had the lowest image "
+                                                f"loss ({best['image_loss']:.4g} against {loss_now:.4g} now); {why}"))
             return False
+
+        if rec["done"] >= options.final_structure_rounds:
+            return keep_best("no rounds left")
+        pass_s = elapsed() - stage_t0
+        if time_limit is not None and elapsed() + 1.5 * pass_s > time_limit:
+            rec["skipped"] = "the time limit would be passed"
+            return keep_best(rec["skipped"])
         n_log = len(structure)
         level = stage_level(last)
+        t_round = elapsed()
         new_state = structure_round(st, model, levels_data[level],
                                     lambda s: objective_for(s, FitParameters.for_state(stage_free(last), s, **param_kw), last),
                                     options, target, structure, last,
                                     [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)],
                                     density_scale=float(info.get("thickness_starts", {}).get(
                                         "chosen", options.init_thickness_starts[0])))
-        info["final_structure_rounds"] = done + 1
+        rec["done"] += 1
         if not any(e.get("action") in ("prune", "grow") for e in structure[n_log:]):
-            return False
+            return keep_best("the round changed no ball")
+        if time_limit is not None and elapsed() + pass_s > time_limit:  # the round itself took the room
+            rec["skipped"] = f"the time limit would be passed (the round took {elapsed() - t_round:.0f} s)"
+            return keep_best(rec["skipped"])
         state = new_state
         checkpoint(last, 0, state, None, None, None, None)
         return True
@@ -515,6 +539,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     if not message:
         message = status.message
 
+    if "best" in info.get("final_structure_rounds", {}):
+        info["final_structure_rounds"]["best"].pop("state", None)  # the state is the result's
     # final evaluation at full size and full grid
     final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res, info)
     set_settings(final_settings)
