@@ -147,8 +147,8 @@ class FitOptions(Schema):
         "also grow where the local |luminance error| exceeds this x the median cloud luminance (0 = off)"), ge=0.0)
     final_structure_rounds: int = key(0, (
         "after the full-size stage, this many more prune/grow rounds at full size, each followed by the full-size stage again "
-        "from where it ended (only where the round changed the balls); the coarse stages' rounds see the cloud at 1/2 and "
-        "1/4 size"), ge=0, le=8)
+        "from where it ended (only where the round changed the balls); the pass with the lowest image loss is the result. "
+        "The coarse stages' rounds see the cloud at 1/2 and 1/4 size"), ge=0, le=8)
     reg_weight: float = key(1e-9, "ridge weight on the unconstrained vector's change", ge=0.0)
     checkpoint_every: int = key(10, "checkpoint every this many iterations (0 = only at stage ends)", ge=0)
     time_limit_s: float = key(900.0, "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)",
