@@ -13,10 +13,10 @@ Mapping (every item checked against the renderer by ``tests/test_mitsuba_oracle.
   atmosphere's, or a constant sky with its own ground radiance) as an ``envmap`` of
   ``sky.radiance`` on an equirectangular image (``cloudfit.sky_export``'s convention, Blender's: z
   up, the centre column looking along +x, azimuth decreasing to the right; rows at Mitsuba's lookup
-  elevations, the first and last on the poles: ``envmap_directions``) with ``to_world`` =
-  ``ENVMAP_TO_WORLD``, the rotation that takes Mitsuba's y-up envmap frame (u = 0 looking along -z,
-  u = 1/4 along +x) onto it: local x -> world y, local y -> world z, local z -> world x. The sun's
-  disc is not in the map (the sun is the ``directional`` emitter);
+  elevations, the first and last on the poles: ``equirect_directions(..., rows="poles")``) with
+  ``to_world`` = ``ENVMAP_TO_WORLD``, the rotation that takes Mitsuba's y-up envmap frame (u = 0
+  looking along -z, u = 1/4 along +x) onto it: local x -> world y, local y -> world z, local z ->
+  world x. The sun's disc is not in the map (the sun is the ``directional`` emitter);
 * cloud: a ``cube`` with a ``null`` BSDF around the grid box, whose interior is a ``heterogeneous``
   medium: ``sigma_t`` = a ``gridvolume`` of the density (trilinear; its ``to_world`` maps the unit
   cube onto the grid box, so voxel centres sit where cloudfit puts them) times ``scale`` =
@@ -37,7 +37,6 @@ between the cloud and the camera, so compare with ``RenderSettings.aerial_perspe
 from __future__ import annotations
 
 import glob
-import math
 import os
 
 import numpy as np
@@ -119,24 +118,12 @@ def phase_dict(medium) -> dict:
     return {"type": "tabphase", "values": ", ".join(f"{v:.10g}" for v in values)}
 
 
-def envmap_directions(width: int, height: int, dtype=torch.float64, device=None) -> torch.Tensor:
-    """Unit world directions (height, width, 3) at which Mitsuba's envmap looks up its pixels:
-    column i at azimuth 180 - 360 (i + 0.5) / width degrees (``cloudfit.sky_export``'s columns),
-    row j at elevation 90 - 180 j / (height - 1) degrees: Mitsuba's lookup puts the first and the last
-    row on the poles (it scales v by height - 1), not at pixel centres as ``sky_export`` does."""
-    u = (torch.arange(width, dtype=torch.float64) + 0.5) / width
-    v = torch.arange(height, dtype=torch.float64) / (height - 1)
-    az = math.pi - 2.0 * math.pi * u
-    el = 0.5 * math.pi - math.pi * v
-    E, A = torch.meshgrid(el, az, indexing="ij")
-    d = torch.stack((torch.cos(E) * torch.cos(A), torch.cos(E) * torch.sin(A), torch.sin(E)), -1)
-    return d.to(dtype=dtype, device=device)
-
-
 def envmap_image(sky, width: int = ENVMAP_SIZE[0], height: int = ENVMAP_SIZE[1]) -> np.ndarray:
     """``sky.radiance`` as a (height, width, 3) float32 equirectangular image at Mitsuba's envmap
-    lookup directions (``envmap_directions``; with ``ENVMAP_TO_WORLD`` it is Mitsuba's envmap).
+    lookup directions (``cloudfit.sky_export.equirect_directions(..., rows="poles")``; with
+    ``ENVMAP_TO_WORLD`` it is Mitsuba's envmap).
     Radiance must be finite and non-negative."""
+    from cloudfit.sky_export import equirect_directions
     from forward.sky_light import as_radiance_function
 
     try:
@@ -148,7 +135,7 @@ def envmap_image(sky, width: int = ENVMAP_SIZE[0], height: int = ENVMAP_SIZE[1])
     ref = getattr(sky, "sun_direction", None)
     dtype = ref.dtype if torch.is_tensor(ref) else torch.float64
     device = ref.device if torch.is_tensor(ref) else None
-    dirs = envmap_directions(int(width), int(height), dtype=dtype, device=device)
+    dirs = equirect_directions(int(width), int(height), dtype=dtype, device=device, rows="poles")
     with torch.no_grad():
         img = _np(radiance(dirs.reshape(-1, 3))).reshape(int(height), int(width), -1)
     if img.shape[-1] != 3 or not np.all(np.isfinite(img)) or img.min() < 0:

@@ -30,11 +30,19 @@ from forward.atmosphere import Atmosphere, AtmosphereSky, default_atmosphere
 from forward.lights import direction_from_angles
 
 
-def equirect_directions(width: int, height: int, dtype=None, device=None) -> torch.Tensor:
-    """Unit world directions (height, width, 3) of the pixel centres (convention in the module doc)."""
+def equirect_directions(width: int, height: int, dtype=None, device=None, rows: str = "centres") -> torch.Tensor:
+    """Unit world directions (height, width, 3) of the pixel centres (convention in the module doc).
+    ``rows = "poles"``: row j at elevation 90 - 180 j / (height - 1) degrees instead, the first and the
+    last row on the poles, where Mitsuba's envmap looks its rows up (it scales v by height - 1);
+    the columns are the same."""
+    if rows not in ("centres", "poles"):
+        raise ValueError(f"rows must be 'centres' or 'poles', got {rows!r}")
     dtype = dtype or torch.get_default_dtype()
     u = (torch.arange(width, dtype=torch.float64) + 0.5) / width
-    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
+    if rows == "centres":
+        v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
+    else:
+        v = torch.arange(height, dtype=torch.float64) / max(height - 1, 1)
     az = math.pi - 2.0 * math.pi * u
     el = 0.5 * math.pi - math.pi * v
     E, A = torch.meshgrid(el, az, indexing="ij")

@@ -72,7 +72,7 @@ def quadrature_cells(n: int, side: int = BOUNDARY_CELL_SIDE, dtype=torch.float64
     [-1, 1]), azimuths in the node's sector of 2 pi / (2 n). Each cell's solid angle is its
     direction's weight, so the mean of a radiance over a cell times the weight is its exact integral
     over the cell up to the midpoint rule."""
-    mu_t, w_t = _gauss_legendre(int(n))
+    _, w_t = _gauss_legendre(int(n))
     edges = [-1.0]
     for w_i in w_t:
         edges.append(edges[-1] + w_i)

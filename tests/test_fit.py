@@ -145,6 +145,7 @@ def test_final_structure_rounds_grow_at_full_size_and_resume(tmp_path):
     target = tiny_target(3, n=6, size=32, res=24)
     opts = quick(iters=[8, 8], max_balls=12, final_structure_rounds=1)
     plain = fit(target, quick(iters=[8, 8], max_balls=12), progress=False)
+    assert "final_structure_rounds" not in plain.info  # off by default: no extra evaluation, no record
     ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
     last = [e for e in ref.structure if e["stage"] == 1 and e["action"] in ("prune", "grow")]
     assert last, ref.structure  # the round at full size changed the balls (measured: 2 -> 1 -> 2)

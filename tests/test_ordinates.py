@@ -480,7 +480,6 @@ def test_thick_column_tolerance_is_continuous_and_keeps_tighter_requests():
     assert thick_column_tolerance(1e-7, 5.0) == 1e-7
 
 
-
 @pytest.mark.parametrize("n", [2, 3, 4, 6])
 def test_sky_enters_with_its_cells_energy(n):
     """The radiance entering along each direction is the sky's mean over the direction's cell, so a

@@ -392,7 +392,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                     options, target, structure, last,
                                     [(m, lv[level], t) for m, lv, t in zip(models, levels_views, targets, strict=True)],
                                     density_scale=float(info.get("thickness_starts", {}).get(
-                                        "chosen", options.init_thickness_starts[0])))
+                                        "chosen", options.init_thickness_starts[0])), base_loss=loss_now)
         rec["done"] += 1
         if not any(e.get("action") in ("prune", "grow") for e in structure[n_log:]):
             return keep_best("the round changed no ball")
@@ -510,7 +510,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     continue
                 info["g_hold"].update(held=False, value=info["g_hold"]["g_at_end_of_free_stage"],
                                       rerun="skipped: the time limit would be passed")
-            if stage == n_stages - 1 and (options.prune or options.grow) and final_round(state):
+            if (stage == n_stages - 1 and options.final_structure_rounds > 0 and (options.prune or options.grow)
+                    and final_round(state)):
                 continue  # the full-size stage again, from the new balls
             if converged and stage == n_stages - 1:
                 status = FitStatus.converged

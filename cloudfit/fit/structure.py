@@ -14,7 +14,7 @@ __all__ = ["structure_round"]
 
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
-                    stage: int, views: list | None = None, density_scale: float = 1.0):
+                    stage: int, views: list | None = None, density_scale: float = 1.0, base_loss: float | None = None):
     """Prune balls whose removal raises the loss by less than ``prune_tol`` (relative; at most a
     quarter of the balls per round, the least useful first, never the last ball), then grow up to
     ``grow_max`` balls on the under-covered cloud pixels (target cloud mask where the fit's alpha is
@@ -30,7 +30,8 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
         obj = objective_factory(s)
         return obj.image_only_loss(obj.params.pack(s))
 
-    base_loss = loss_of(state)
+    if base_loss is None:  # the caller may know it: the image loss of ``state`` (all views)
+        base_loss = loss_of(state)
     B = state.num_balls
     if options.prune and B > 1:
         incs = []
