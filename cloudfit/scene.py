@@ -162,6 +162,9 @@ class RenderSection(Schema):
         "multiple_scattering = discrete_ordinates: angular resolution n (n cosines x 2n azimuths, spherical harmonics to "
         "degree n - 1, delta-M at degree n)"), ge=2, le=16)
     ordinates_tol: float = key(1e-3, "discrete_ordinates: relative residual of the GMRES solve", gt=0.0, le=1.0)
+    ordinates_interpolation: Literal["quadratic", "linear"] = key("quadratic", (
+        "discrete_ordinates: how each sweep reads the upwind plane (quadratic: second order laterally; linear: bilinear, "
+        "numerically diffusive)"))
     first_order: FirstOrder = key("exact", (
         "single scattering of sunlight: exact at any voxel optical depth (line integrals where voxels are thick) or the plain "
         "midpoint march (faster, 11-85 % low at sigma h 0.5-4 per voxel)"))

@@ -133,7 +133,7 @@ def higher_order_source(extinction, tau_sun, spec: GridSpec, medium, sun_directi
         scaled_t = _scaled_sun_beam(extinction, tau_sun, spec, medium, settings)
         coeff, oinfo = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                         scaled_t.to(dt), sun_direction.to(dt), n=settings.ordinates_n,
-                                        tol=settings.ordinates_tol)
+                                        tol=settings.ordinates_tol, interpolation=settings.ordinates_interpolation)
         info["ordinates"] = oinfo
         coeff = _towards_eye(coeff, cspec, camera.position if towards_eye else None)
         parts["sun_ordinates"] = coeff[0].to(extinction.dtype)
@@ -271,7 +271,8 @@ def _ordinates_with_sky(extinction, tau_sun, spec: GridSpec, medium, sun_directi
     beam = None if tau_sun is None else _scaled_sun_beam(extinction, tau_sun, spec, medium, settings).to(dt)
     coeff, info = ordinates_source(sigma_c.to(dt), cspec.spacing, torch.as_tensor(medium.albedo, dtype=dt), medium,
                                    beam, None if sun_direction is None else sun_direction.to(dt), n=settings.ordinates_n,
-                                   boundary_radiance=boundary, tol=settings.ordinates_tol)
+                                   boundary_radiance=boundary, tol=settings.ordinates_tol,
+                                   interpolation=settings.ordinates_interpolation)
     info = dict(info, sky_shapes=int(colours.shape[0]), ms_grid=list(cspec.shape))
     coeff = _towards_eye(coeff, cspec, eye)
     fields = torch.stack([upsample(coeff[c].to(extinction.dtype), cspec, spec) for c in range(coeff.shape[0])], 0)

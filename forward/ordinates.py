@@ -15,8 +15,10 @@ The method is SHDOM's in its essentials (Evans 1998), on the coarse multiple-sca
   delta-M scaled sun beam T' = exp(-tau'_sun);
 * **short characteristics**: every direction is swept plane by plane along its dominant axis
   (upwind to downwind); a cell centre's radiance comes from the point where its characteristic
-  crosses the previous plane (bilinear interpolation there) with the exact integral of a source
-  linear along the characteristic;
+  crosses the previous plane (biquadratic interpolation there by default, bilinear as an option:
+  bilinear smears the radiance laterally plane after plane, a numerical diffusion that brightened
+  the shadowed sides of the three-view Mitsuba clouds) with the exact integral of a source linear
+  along the characteristic;
 * **Krylov solve**: the moments solve (I - T) phi = b, with T a sweep of the scattering source and
   b the sweep of the beam source (and of the sky's radiance entering at the grid faces), by
   restarted GMRES; gradients by the adjoint solve (``implicit_linear_solve``), never through the
@@ -209,8 +211,22 @@ def kept_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
 # the sweep
 
 
-def _stencil_weights(delta: torch.Tensor) -> torch.Tensor:
-    """Bilinear weights of offsets -1, 0, +1 for a lateral offset |delta| <= 1 (in cells): (K, 3)."""
+#: how the upwind plane is read at a characteristic's foot (``RenderSettings.ordinates_interpolation``)
+INTERPOLATIONS = ("quadratic", "linear")
+
+
+def _stencil_weights(delta: torch.Tensor, interpolation: str = "linear") -> torch.Tensor:
+    """Weights of offsets -1, 0, +1 for a lateral offset |delta| <= 1 (in cells): (K, 3).
+
+    "linear": the bilinear weights (positive; first-order accurate: each plane smears the radiance
+    laterally by delta (1 - delta) cells^2, so a beam crossing N planes spreads by N delta (1 - delta),
+    a numerical diffusion that carries light around a thick cloud into its shadow). "quadratic": the
+    Lagrange weights through -1, 0, +1 (exact for quadratics, sum 1, some negative: second-order
+    accurate, the Lax-Wendroff stencil, stable for |delta| <= 1; a profile keeps its width)."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"render.ordinates_interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    if interpolation == "quadratic":
+        return torch.stack([0.5 * delta * (delta - 1.0), 1.0 - delta * delta, 0.5 * delta * (delta + 1.0)], -1)
     pos = delta.clamp_min(0.0)
     neg = (-delta).clamp_min(0.0)
     return torch.stack([neg, 1.0 - pos - neg, pos], -1)
@@ -233,9 +249,10 @@ class SweepGeometry:
     """Everything about a sweep that depends on the grid, the extinction and the directions but not
     on the source: per direction group (dominant axis, sign) the stencil weights and, per cell, the
     characteristic's attenuation e = exp(-dtau) and the linear-source factors A = 1 - (1 - e)/dtau,
-    B = (1 - e)/dtau - e (so I = I_up e + S A + S_up B)."""
+    B = (1 - e)/dtau - e (so I = I_up e + S A + S_up B); ``interpolation`` reads the upwind plane at
+    the characteristic's foot (``_stencil_weights``)."""
 
-    def __init__(self, sigma: torch.Tensor, spacing, dirs: torch.Tensor):
+    def __init__(self, sigma: torch.Tensor, spacing, dirs: torch.Tensor, interpolation: str = "quadratic"):
         self.shape = tuple(sigma.shape)
         self.groups: list[dict[str, Any]] = []
         h = [float(v) for v in spacing]
@@ -252,13 +269,16 @@ class SweepGeometry:
                 L = h[a] / Dg[:, a].abs()  # km along the characteristic between two planes
                 db = -Dg[:, others[0]] * L / h[others[0]]
                 dc = -Dg[:, others[1]] * L / h[others[1]]
-                W = _stencil_weights(db)[:, :, None] * _stencil_weights(dc)[:, None, :]  # (Kg, 3, 3)
+                # the radiance and the source at the characteristic's foot: ``interpolation``; the
+                # extinction there bilinearly (positive, so that the attenuation stays <= 1)
+                W = _stencil_weights(db, interpolation)[:, :, None] * _stencil_weights(dc, interpolation)[:, None, :]
+                W_lin = _stencil_weights(db)[:, :, None] * _stencil_weights(dc)[:, None, :]  # (Kg, 3, 3)
                 perm = [a] + others
                 sig = sigma.permute(*perm)  # (n, nb, nc)
                 if sign < 0:
                     sig = sig.flip(0)
                 prev = torch.cat([torch.zeros_like(sig[:1]), sig[:-1]], 0)  # plane upstream, 0 outside
-                sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W, None)  # (n, Kg, nb, nc)
+                sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W_lin, None)  # (n, Kg, nb, nc)
                 dtau = L[None, :, None, None] * 0.5 * (sig[:, None] + sig_up)
                 e = torch.exp(-dtau)
                 small = dtau < 1e-6
@@ -387,7 +407,8 @@ def sweep_transpose(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Ten
 
 def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_transmittance: torch.Tensor | None,
                      sun_direction: torch.Tensor | None, n: int = 4, boundary_radiance=None, tol: float = 1e-4,
-                     max_iter: int = 300, restart: int = 30) -> tuple[torch.Tensor, dict]:
+                     max_iter: int = 300, restart: int = 30,
+                     interpolation: str = "quadratic") -> tuple[torch.Tensor, dict]:
     """Orders >= 2 (sun: the beam's scattering of order >= 2; sky: all orders of the radiance entering
     at the faces) as source-function coefficients (C, M, nx, ny, nz), M = n^2: evaluate towards a
     direction v with ``evaluate_harmonics``; integrate along a camera ray with sigma' =
@@ -406,6 +427,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
             (the sun's aureole, the horizon) enters with its cell's energy, not a point sample's.
         tol: GMRES's relative tolerance, tightened where a column is optically thick
             (``thick_column_tolerance``; info: ``tol_requested``, ``tol`` used).
+        interpolation: of the upwind plane in the sweep, "quadratic" or "linear" (``_stencil_weights``).
     Returns:
         coefficients (C, M, nx, ny, nz) of the orders >= 2 source function (C = 1 for the sun per unit
         irradiance, J for the sky; with both, C = 1 + J: the sun's channel first, then the sky's,
@@ -437,7 +459,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     sigma_s = dm.factor * sigma
     degrees = torch.tensor(degree_of_each_harmonic(L), device=device)
     a_m = albedo_s * chi_s[degrees]  # (M,)
-    geo = SweepGeometry(sigma_s, spacing, dirs)
+    geo = SweepGeometry(sigma_s, spacing, dirs, interpolation)
     column_tau = scaled_column_optical_depth(sigma_s.detach(), spacing)
     tol_used = thick_column_tolerance(tol, column_tau)
     beam: torch.Tensor | None = None
@@ -460,7 +482,8 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     # the sweep geometry depends on sigma_s: give the adjoint its dependence through a wrapper that
     # rebuilds the geometry when gradients are needed
     def T_params(phi, a_m_, sigma_s_):
-        g = geo if not torch.is_grad_enabled() or not sigma_s_.requires_grad else SweepGeometry(sigma_s_, spacing, dirs)
+        g = geo if not torch.is_grad_enabled() or not sigma_s_.requires_grad else SweepGeometry(sigma_s_, spacing, dirs,
+                                                                                                    interpolation)
         return sweep(g, Y, w, a_m_[None, :, None, None, None] * phi, None, None, None)
 
     def T_transpose(v, a_m_, sigma_s_):  # sigma_s_ has the values geo was built from
@@ -471,6 +494,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
                                       restart=restart, max_iter=max_iter, warm_key="ordinates:" + kind)
     coeff = a_m[None, :, None, None, None] * (phi * scale)
     info = dict(info, directions=int(dirs.shape[0]), harmonics=int(Y.shape[1]), delta_m_f=float(f.detach()),
+                interpolation=interpolation,
                 scaled_column_optical_depth=column_tau, tol_requested=float(tol), tol=tol_used,
                 seconds=time.perf_counter() - t0)
     return coeff, info

@@ -55,6 +55,9 @@ class RenderSettings:
     ordinates_n, ordinates_tol: multiple_scattering = "discrete_ordinates"
         (forward/ordinates.py): angular resolution n (2 n^2 directions, delta-M at degree n) and the
         GMRES tolerance; with sky_elements > 0 the sky goes through the same solve.
+    ordinates_interpolation: how the sweep reads the upwind plane, "quadratic" (default; second
+        order laterally) or "linear" (bilinear, numerically diffusive: on the three-view Mitsuba
+        set it made the clouds' shadowed sides brighter, docs/multiple-scattering.md).
     tolerance: multiple_scattering = "auto": the target relative RMSE per cloud pixel; auto picks
         the cheapest method and angular resolution whose error, estimated on a preview, meets it
         (forward/auto.py; the result's info["auto"] says what it chose and why).
@@ -75,6 +78,7 @@ class RenderSettings:
     sun_near_voxels: float = 8.0
     ordinates_n: int = 4
     ordinates_tol: float = 1e-3
+    ordinates_interpolation: str = "quadratic"
     tolerance: float = 0.05
 
     def __post_init__(self) -> None:
@@ -93,6 +97,9 @@ class RenderSettings:
             raise ValueError(f"render.ordinates_n must be in 2..16, got {self.ordinates_n}")
         if not 0.0 < self.ordinates_tol < 1.0:
             raise ValueError(f"render.ordinates_tol must be in (0, 1), got {self.ordinates_tol}")
+        if self.ordinates_interpolation not in ("quadratic", "linear"):
+            raise ValueError(f"render.ordinates_interpolation must be 'quadratic' or 'linear', "
+                             f"got {self.ordinates_interpolation!r}")
         if not 0.0 < self.tolerance < 1.0:
             raise ValueError(f"render.tolerance must be in (0, 1), got {self.tolerance}")
         if self.sky_view_grid < 1:

@@ -76,6 +76,43 @@ def test_sweep_attenuates_a_boundary_beam_exactly_along_an_axis():
     torch.testing.assert_close(phi[0, 0, 1, 1], expected, rtol=1e-12, atol=0)
 
 
+def _swept_profile(interpolation: str, offset: float, planes: int = 24):
+    """A Gaussian profile (variance 4 cells^2 across x) emitted in the first z plane of a nearly
+    transparent grid, carried by one direction that moves ``offset`` cells in x per z plane: the
+    radiance in the last plane as a function of x (the lateral axis is 64 cells, y uniform)."""
+    h = 0.1
+    d = torch.tensor([offset, 0.0, 1.0], dtype=D)
+    dirs = (d / d.norm())[None]
+    sigma = torch.full((64, 4, planes), 1e-4, dtype=D)
+    geo = SweepGeometry(sigma, (h, h, h), dirs, interpolation)
+    x = torch.arange(64, dtype=D)
+    beam = torch.zeros((1, 64, 4, planes), dtype=D)
+    beam[0, :, :, 0] = torch.exp(-0.5 * (x - 16.0) ** 2 / 4.0)[:, None]
+    out = sweep(geo, torch.ones(1, 1, dtype=D), torch.ones(1, dtype=D), None, beam, torch.ones(1, dtype=D), None)
+    return out[0, 0, :, 1, -1]
+
+
+@pytest.mark.parametrize("offset", [0.3, 0.5, 0.8])
+def test_quadratic_sweep_carries_a_profile_without_numerical_diffusion(offset):
+    """Light crossing planes obliquely: the exact solution is the emitted profile shifted by
+    ``offset`` cells per plane, its width unchanged. The quadratic stencil keeps the centre and the
+    variance (4 cells^2) to a few percent after 23 planes; the bilinear one keeps the centre but
+    widens the profile by 23 offset (1 - offset) cells^2 (its numerical diffusion), which the test
+    can tell: more than 50 % wider."""
+    x = torch.arange(64, dtype=D)
+    for interpolation in ("quadratic", "linear"):
+        p = _swept_profile(interpolation, offset)
+        mass = p.sum()
+        centre = float((x * p).sum() / mass)
+        variance = float(((x - centre) ** 2 * p).sum() / mass)
+        assert centre == pytest.approx(16.0 + 23 * offset, abs=0.05)
+        if interpolation == "quadratic":
+            assert variance == pytest.approx(4.0, rel=0.05)
+        else:
+            assert variance == pytest.approx(4.0 + 23 * offset * (1 - offset), rel=0.05)
+            assert variance > 1.5 * 4.0
+
+
 def test_sweep_returns_the_source_deep_inside_an_absorbing_medium():
     """With a source function uniform in space (any angular shape up to degree n - 1) in a uniform,
     optically thick medium, the radiance far from the faces is the source itself, I(Omega) = J(Omega),
@@ -230,9 +267,10 @@ def test_conservative_cloud_vanishes_in_a_uniform_sky():
     assert float((old.radiance / sky.radiance - 1)[cloud].mean()) < -0.1  # the check can tell
 
 
+@pytest.mark.parametrize("interpolation", ["quadratic", "linear"])
 @pytest.mark.parametrize("n, shape, spacing", [(2, (5, 4, 6), (0.1, 0.13, 0.07)), (4, (6, 7, 5), (0.2, 0.1, 0.1)),
                                                (5, (4, 5, 6), (0.1, 0.1, 0.3))])
-def test_sweep_transpose_is_the_exact_transpose(n, shape, spacing):
+def test_sweep_transpose_is_the_exact_transpose(n, shape, spacing, interpolation):
     """<sweep(s), G> = <s, sweep_transpose(G)> for random sources and adjoints on unequal cells
     (every axis dominant for some directions, both signs): the adjoint solve's operator is the
     transpose of the forward one to rounding, so the gradients it gives are the exact gradients
@@ -241,7 +279,7 @@ def test_sweep_transpose_is_the_exact_transpose(n, shape, spacing):
     sigma = torch.rand(shape, dtype=D) * 10
     dirs, w = quadrature(n, dtype=D)
     Y = real_spherical_harmonics(n - 1, dirs)
-    geo = SweepGeometry(sigma, spacing, dirs)
+    geo = SweepGeometry(sigma, spacing, dirs, interpolation)
     s = torch.randn((2, n * n) + shape, dtype=D)
     G = torch.randn((2, n * n) + shape, dtype=D)
     lhs = float((sweep(geo, Y, w, s, None, None, None) * G).sum())
