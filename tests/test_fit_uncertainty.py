@@ -4,6 +4,7 @@ wide one leaves the image to decide)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -223,19 +224,43 @@ def test_model_shift_predicts_the_refit_with_the_check_model():
     whose model is already n = 6 reports no shift."""
     sd = random_cloud_scene(2, n_balls=3, size=24, resolution=16, multiple_scattering="discrete_ordinates")
     sd["medium"].update(albedo=0.999, g=0.85)
-    sd["render"].update(sky_elements=6, ordinates_n=6)
+    # the bilinear sweep: with the quadratic one n = 2 and n = 6 agree so well on this tiny cloud that
+    # the refit moves g by only 0.004, too little to test the prediction against
+    sd["render"].update(sky_elements=6, ordinates_n=6, ordinates_interpolation="linear")
     t = render_scene_target(sd, name="tiny3")
     base = dict(levels=1, iters=[0, 30], max_balls=6, time_limit_s=0, checkpoint_every=0, free=["g"], solver="lm",
                 ms_method="discrete_ordinates", uncertainty_params="all", priors=False, grow=False, prune=False)
-    coarse = fit(t, FitOptions(ordinates_n=2, uncertainty_model_check_n=6, **base), progress=False)
-    fine = fit(t, FitOptions(ordinates_n=6, **base), progress=False)
+    coarse = fit(t, FitOptions(ordinates_n=2, uncertainty_model_check_n=6, uncertainty_model_check_grid=1, **base),
+                 progress=False)
+    fine = fit(t, FitOptions(ordinates_n=6, uncertainty_model_check_grid=1, **base), progress=False)
     u = coarse.uncertainty["g"]
     moved = float(fine.state.g) - float(coarse.state.g)
     assert abs(moved) > 0.005, moved  # the two models disagree enough to test the prediction
     assert u["model_shift"] * moved > 0 and abs(u["model_shift"] - moved) < 0.35 * abs(moved), (u["model_shift"], moved)
     assert u["sigma"] == pytest.approx(math.hypot(u["sigma_laplace"], u["model_shift"]), rel=1e-12)
-    assert coarse.uncertainty["_meta"]["model_check"]["model"] == "discrete_ordinates n = 6"
+    assert coarse.uncertainty["_meta"]["model_check"]["model"] == "discrete_ordinates n = 6, ms_downsample 2"
     assert "model_shift" not in fine.uncertainty["g"] and "model_check" not in fine.uncertainty["_meta"]
+
+
+def test_model_check_refines_the_solve_grid_and_the_directions():
+    """The check model is ordinates at uncertainty_model_check_n on a grid uncertainty_model_check_grid
+    times finer (at least the density's own); no check where the fit's model is already that."""
+    from cloudfit.fit.setup import model_check_name, model_check_settings
+    from forward.lights import ConstantSky
+    from forward.render import RenderSettings
+
+    sky = ConstantSky(torch.tensor([0.05, 0.08, 0.15]))
+    fit_model = RenderSettings(multiple_scattering="discrete_ordinates", ordinates_n=4, sky_elements=6, ms_downsample=2)
+    check = model_check_settings(fit_model, FitOptions(), sky)
+    assert (check.multiple_scattering, check.ordinates_n, check.ms_downsample) == ("discrete_ordinates", 6, 1)
+    assert model_check_name(check) == "discrete_ordinates n = 6, ms_downsample 1"
+    same_grid = model_check_settings(fit_model, FitOptions(uncertainty_model_check_grid=1), sky)
+    assert (same_grid.ordinates_n, same_grid.ms_downsample) == (6, 2)
+    coarse = model_check_settings(dataclasses.replace(fit_model, ms_downsample=4), FitOptions(), sky)
+    assert coarse.ms_downsample == 2
+    finest = dataclasses.replace(fit_model, ordinates_n=6, ms_downsample=1)
+    assert model_check_settings(finest, FitOptions(), sky) is None
+    assert model_check_settings(fit_model, FitOptions(uncertainty_model_check_n=0), sky) is None
 
 
 def test_g_undetermined_where_the_free_stage_ends_reruns_the_stage_with_g_held(monkeypatch):

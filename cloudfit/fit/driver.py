@@ -21,6 +21,7 @@ from cloudfit.fit.setup import (
     fit_render_settings,
     initial_state,
     level_resolution,
+    model_check_name,
     model_check_settings,
     photo_camera,
     pinned_auto_settings,
@@ -28,6 +29,7 @@ from cloudfit.fit.setup import (
 from cloudfit.fit.structure import structure_round
 from cloudfit.fit.targets import Target
 from cloudfit.fit.uncertainty import uncertainties
+from forward.budget import MemoryBudgetError
 
 __all__ = ["fit", "build_model", "initial_state", "structure_round", "level_resolution", "photo_camera",
            "fit_render_settings", "final_render_settings"]
@@ -595,11 +597,14 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                                                      options.uncertainty_ordinates_tol)))
         try:
             check = model_check_settings(final_settings, options, model.sky)
-            check_images = None
+            check_images, check_error = None, None
             if check is not None:  # the same optimum through a finer model, once per view
                 set_settings(check)
-                with torch.no_grad():
-                    check_images = [vobj.image(u_star)[0] for vobj in objective_views(final_obj)]
+                try:
+                    with torch.no_grad():
+                        check_images = [vobj.image(u_star)[0] for vobj in objective_views(final_obj)]
+                except (MemoryError, MemoryBudgetError) as exc:  # the finer grid over the budget: no check
+                    check_error, check = f"model check skipped: {exc}", None
                 set_settings(dataclasses.replace(final_settings, ordinates_tol=min(
                     final_settings.ordinates_tol, options.uncertainty_ordinates_tol)))
             unc_obj, unc_u = final_obj, u_star
@@ -609,7 +614,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                         float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
                 unc_u = params_g.pack(state)
             unc = uncertainties(unc_obj, unc_u, options.uncertainty_params, options.noise_block_px, check_images,
-                                f"discrete_ordinates n = {check.ordinates_n}" if check is not None else "")
+                                model_check_name(check) if check is not None else "")
+            if check_error is not None:
+                unc.setdefault("_meta", {})["model_check"] = dict(error=check_error)
             if info.get("g_hold", {}).get("held") and "g" in unc.get("_meta", {}).get("determination", {}):
                 det = unc["_meta"]["determination"]["g"]
                 det["held"] = True

@@ -172,6 +172,10 @@ class FitOptions(Schema):
         "to its sigma in quadrature (0 = off; skipped where the fit's model is already ordinates at this n or above, and for "
         "model = scene)"),
         ge=0, le=16)
+    uncertainty_model_check_grid: int = key(2, (
+        "the model-error check's multiple-scattering grid is this many times finer than the fit's (render.ms_downsample "
+        "divided by it, at least 1: the density's own grid; 1 = the fit's grid): on the three-view Mitsuba targets the "
+        "solve's grid, not its angular resolution, was the model's main error (docs/multiple-scattering.md)"), ge=1, le=8)
     noise_block_px: int = key(8, (
         "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)
     photo_fov_deg: float = key(45.0, "photos: vertical field of view of the default camera", unit="deg", ge=1.0, le=170.0)

@@ -14,7 +14,8 @@ from cloudfit.fit.options import FitOptions
 from cloudfit.fit.targets import Target
 
 __all__ = ["build_model", "initial_state", "level_resolution", "photo_camera", "fit_render_settings",
-           "final_render_settings", "model_check_settings", "pinned_auto_settings"]
+           "final_render_settings", "model_check_settings", "model_check_name",
+           "pinned_auto_settings"]
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -77,15 +78,24 @@ def final_render_settings(settings, options: FitOptions, num_views: int = 1):
 
 def model_check_settings(settings, options: FitOptions, sky):
     """The render settings of the uncertainties' model-error check: the final settings with the
-    orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n``; None when
-    the check is off, the fit's model is already that (or finer), or ``model = "scene"`` (the scene's
-    render settings are then the model by the user's word: a target rendered with them)."""
+    orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n`` on a
+    multiple-scattering grid ``uncertainty_model_check_grid`` times finer (``ms_downsample`` divided
+    by it, at least 1); None when the check is off, the fit's model is already that (or finer), or
+    ``model = "scene"`` (the scene's render settings are then the model by the user's word: a target
+    rendered with them)."""
     n = options.uncertainty_model_check_n
-    if n == 0 or options.model == "scene" or (settings.multiple_scattering == "discrete_ordinates" and settings.ordinates_n >= n):
+    downsample = max(1, int(settings.ms_downsample) // int(options.uncertainty_model_check_grid))
+    if n == 0 or options.model == "scene" or (settings.multiple_scattering == "discrete_ordinates"
+                                              and settings.ordinates_n >= n and settings.ms_downsample <= downsample):
         return None
     full = fit_render_settings(settings, options.replace(model="full", ms_method="discrete_ordinates", ordinates_n=n),
                                sky)
-    return dataclasses.replace(full, ordinates_tol=min(settings.ordinates_tol, 1e-4))
+    return dataclasses.replace(full, ordinates_tol=min(settings.ordinates_tol, 1e-4), ms_downsample=downsample)
+
+
+def model_check_name(check) -> str:
+    """How the report names the check model: ``discrete_ordinates n = 6, ms_downsample 1``."""
+    return f"discrete_ordinates n = {check.ordinates_n}, ms_downsample {check.ms_downsample}"
 
 
 def pinned_auto_settings(settings, model, state, width: int, height: int, resolution: int, info: dict):

@@ -17,10 +17,13 @@ from the prior in sigmas of what noise could do (|z| > 2 is stated: on real phot
 sat 0.05-0.09 below the water-cloud prior, the model's error absorbed into g). Without a prior, a g
 with sigma > 0.1 is reported as not determined.
 
-**Model error, the check** (``uncertainty_model_check_n``, default 6): the Laplace sigma is what the
-image's noise leaves; it says nothing of the forward model's own error, which moves the optimum
-itself (on Mitsuba targets g sat 4-17 such sigmas below its prior). At the optimum the image is
-rendered once more by a finer model (discrete ordinates at n = 6, sun and sky through the solve),
+**Model error, the check** (``uncertainty_model_check_n``, default 6; ``uncertainty_model_check_grid``,
+default 2): the Laplace sigma is what the image's noise leaves; it says nothing of the forward
+model's own error, which moves the optimum itself (on Mitsuba targets g sat 4-17 such sigmas below
+its prior). At the optimum the image is rendered once more by a finer model (discrete ordinates at
+n = 6, sun and sky through the solve, on a multiple-scattering grid twice as fine: on the three-view
+Mitsuba targets the solve's grid was the model's main error and n = 6 on the fit's grid was
+further from Mitsuba than n = 4, docs/multiple-scattering.md),
 and the optimum's linearised move to that model, the Gauss-Newton step of the same posterior with
 the finer model's residuals,
 
