@@ -13,7 +13,8 @@ rerun with the same passes and spp.
 
 cloudfit runs on THREADS torch threads (environment, default 1), each method once to warm up and
 then timed; for the ordinates also forward + backward (gradients of the image sum in the
-extinction scale and g). model_error = sqrt(block_rel_rmse^2 - mitsuba_block_noise^2) on 4x4
+extinction scale and g); the ordinates with the sweep's quadratic stencil (the default) and, at n = 4
+and 6, with the bilinear one ("linear"). model_error = sqrt(block_rel_rmse^2 - mitsuba_block_noise^2) on 4x4
 blocks, pixel_model_error the same per pixel (alpha > 0.5). Mitsuba's speed is measured in the same
 run (one more pass of the same spp, mitsuba_pass_seconds_now; its threads: all cores), and
 mitsuba_seconds_at_equal_pixel_error = that pass time x passes x (mitsuba_pixel_noise /
@@ -86,16 +87,18 @@ def main() -> None:
     alpha = None
     rows = []
     ordinates = (4, 5, 6, 8) if with_sky else (4, 6, 8)  # n = 5: the cheapest that may meet the sky's targets
-    for method, n in [("none", 0), ("diffusion", 0), ("reference_pattern+diffusion", 0)] + [
-            ("discrete_ordinates", k) for k in ordinates]:
+    # the sweep's default (quadratic) stencil, and the bilinear one it replaced at n = 4 and 6
+    for method, n, interpolation in [("none", 0, ""), ("diffusion", 0, ""), ("reference_pattern+diffusion", 0, "")] + [
+            ("discrete_ordinates", k, "quadratic") for k in ordinates] + [
+            ("discrete_ordinates", k, "linear") for k in (4, 6)]:
         st = dataclasses.replace(sc.settings, multiple_scattering=method, ordinates_n=max(n, 2),
-                                 sky_elements=26 if with_sky else 0)
+                                 sky_elements=26 if with_sky else 0, ordinates_interpolation=interpolation or "quadratic")
         render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)  # warm-up
         t = time.perf_counter()
         res = render(sc.density, sc.medium, sc.sun, sky, sc.camera, st)
         dt = time.perf_counter() - t
         fwd_bwd = None
-        if method == "discrete_ordinates" and n <= 6:
+        if method == "discrete_ordinates" and n <= 6 and interpolation == "quadratic":
             ext = torch.as_tensor(sc.medium.extinction_scale).clone().requires_grad_(True)
             g = torch.as_tensor(sc.medium.g).clone().requires_grad_(True)
             t = time.perf_counter()
@@ -117,7 +120,8 @@ def main() -> None:
         pass_blocks = np.stack([blocks(r)[cloud] for r in runs])
         noise = float(np.sqrt((pass_blocks.var(0, ddof=1) / passes).mean()) / bm.mean())
         rmse = float(np.sqrt(((bo - bm) ** 2).mean()) / bm.mean())
-        rows.append(dict(method=method if n == 0 else f"discrete_ordinates n={n}", seconds=round(dt, 2),
+        label = method if n == 0 else f"discrete_ordinates n={n}" + (" linear" if interpolation == "linear" else "")
+        rows.append(dict(method=label, seconds=round(dt, 2),
                          forward_backward_seconds=fwd_bwd, threads=threads,
                          mean_bias=round(float(bo.mean() / bm.mean() - 1), 4),
                          block_rel_rmse=round(rmse, 4), model_error=round(float(np.sqrt(max(rmse**2 - noise**2, 0.0))), 4),
