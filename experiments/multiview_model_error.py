@@ -6,15 +6,19 @@ variant prefers (its g profile).
 Per seed and variant (``errors``): for the front, side and towards-sun views the cloud-pixel bias
 and relative RMSE on 4x4 blocks against the target's own noise floor (two Mitsuba halves), and the
 summed normalised l2 image loss the fit minimises (``fit_multiview_g.view_scores``; the loss on the
-target's weighted pixels). Variants change one thing from the fit's final model (discrete
-ordinates n = 4, 6 sky elements, ms_downsample 2, step_voxels 0.5):
+target's weighted pixels). Variants change one thing from the fits' last-stage model as it was when
+they ran (discrete ordinates n = 4, 6 sky elements, ms_downsample 2, step_voxels 0.5, the bilinear
+sweep); each (seed, variant)'s images are kept in out/multiview_model_error/:
 
-    base      the fit's final model
-    n6, n8    angular resolution of the ordinates
-    ds1       multiple-scattering grid at the density grid's resolution (ms_downsample 1)
-    step025   ray-march step 0.25 voxel
-    sky26     26 sky elements
-    ds1_n6    ms_downsample 1 and n = 6
+    base            the fits' model
+    n6, n8          angular resolution of the ordinates
+    ds4, ds1        multiple-scattering grid 4x coarser / at the density grid's resolution
+    ds1_n6          ms_downsample 1 and n = 6
+    step025         ray-march step 0.25 voxel
+    sky26           26 sky elements (unused by the ordinates: the sky is their boundary)
+    fine_ds2/_ds1   the density refined 2x (trilinear), ms_downsample 2 / 1
+    tol5            GMRES tolerance 1e-5
+    quad, quad_*    the quadratic sweep (today's default), alone / with ds4, ds1, n = 6
 
 ``profile``: for g on a grid around the truth, the extinction scale that minimises the summed image
 loss (golden-section search on log scale; the density's shape and the albedo stay true), under the
