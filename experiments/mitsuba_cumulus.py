@@ -10,6 +10,7 @@ rerun with the same passes and spp.
     python experiments/mitsuba_cumulus.py [passes] [spp] atmosphere   # the atmosphere's sun and sky
         # (sky.model = "atmosphere", Mitsuba: an envmap of it), no air between cloud and camera
         # (aerial_perspective off: Mitsuba has none), 26 sky elements -> mitsuba_cumulus_atmosphere.csv
+    python experiments/mitsuba_cumulus.py 8 128 atmosphere NAME   # -> docs/data/NAME.csv instead
 
 cloudfit runs on THREADS torch threads (environment, default 1), each method once to warm up and
 then timed; for the ordinates also forward + backward (gradients of the image sum in the
@@ -132,7 +133,7 @@ def main() -> None:
                          mitsuba_spp=spp * passes,
                          mitsuba_seconds=round(t_mi, 1), mitsuba_variant=variant))
         print(rows[-1], flush=True)
-    out = OUT.with_name(f"mitsuba_cumulus{suffix}.csv")
+    out = OUT.with_name(sys.argv[4] + ".csv" if len(sys.argv) > 4 else f"mitsuba_cumulus{suffix}.csv")
     OUT.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -258,6 +258,8 @@ def test_model_check_refines_the_solve_grid_and_the_directions():
     assert (same_grid.ordinates_n, same_grid.ms_downsample) == (6, 2)
     coarse = model_check_settings(dataclasses.replace(fit_model, ms_downsample=4), FitOptions(), sky)
     assert coarse.ms_downsample == 2
+    wide = model_check_settings(dataclasses.replace(fit_model, ordinates_n=8), FitOptions(), sky)
+    assert (wide.ordinates_n, wide.ms_downsample) == (8, 1)  # never coarser in angle than the fit
     finest = dataclasses.replace(fit_model, ordinates_n=6, ms_downsample=1)
     assert model_check_settings(finest, FitOptions(), sky) is None
     assert model_check_settings(fit_model, FitOptions(uncertainty_model_check_n=0), sky) is None

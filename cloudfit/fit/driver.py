@@ -603,8 +603,11 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                 try:
                     with torch.no_grad():
                         check_images = [vobj.image(u_star)[0] for vobj in objective_views(final_obj)]
-                except (MemoryError, MemoryBudgetError) as exc:  # the finer grid over the budget: no check
-                    check_error, check = f"model check skipped: {exc}", None
+                except (MemoryError, MemoryBudgetError, RuntimeError) as exc:  # the finer grid out of memory
+                    if isinstance(exc, RuntimeError) and not isinstance(exc, torch.OutOfMemoryError) and \
+                            "allocate" not in str(exc):
+                        raise
+                    check_error, check = f"model check skipped: {type(exc).__name__}: {exc}", None
                 set_settings(dataclasses.replace(final_settings, ordinates_tol=min(
                     final_settings.ordinates_tol, options.uncertainty_ordinates_tol)))
             unc_obj, unc_u = final_obj, u_star

@@ -169,12 +169,13 @@ class FitOptions(Schema):
     uncertainty_model_check_n: int = key(6, (
         "angular resolution of the model-error check: at the optimum the image is rendered once more by discrete ordinates "
         "at this n (sun and sky through the solve), and each reported quantity's linearised move to that model is added "
-        "to its sigma in quadrature (0 = off; skipped where the fit's model is already ordinates at this n or above, and for "
-        "model = scene)"),
+        "to its sigma in quadrature (0 = off; skipped where the fit's model is already ordinates at this n or above on the "
+        "check's grid, and for model = scene)"),
         ge=0, le=16)
     uncertainty_model_check_grid: int = key(2, (
         "the model-error check's multiple-scattering grid is this many times finer than the fit's (render.ms_downsample "
-        "divided by it, at least 1: the density's own grid; 1 = the fit's grid): on the three-view Mitsuba targets the "
+        "// this, at least 1: the density's own grid; 1 = the fit's grid; at ms_downsample 1 and n = 6 a render cost about "
+        "10x the fit's n = 4 one on the fit's grid on the three-view clouds, once per view at the end): on the three-view Mitsuba targets the "
         "solve's grid, not its angular resolution, was the model's main error (docs/multiple-scattering.md)"), ge=1, le=8)
     noise_block_px: int = key(8, (
         "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)

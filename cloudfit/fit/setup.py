@@ -78,9 +78,9 @@ def final_render_settings(settings, options: FitOptions, num_views: int = 1):
 
 def model_check_settings(settings, options: FitOptions, sky):
     """The render settings of the uncertainties' model-error check: the final settings with the
-    orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n`` on a
-    multiple-scattering grid ``uncertainty_model_check_grid`` times finer (``ms_downsample`` divided
-    by it, at least 1); None when the check is off, the fit's model is already that (or finer), or
+    orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n`` (or the
+    fit's own n where that is higher) on a multiple-scattering grid ``uncertainty_model_check_grid``
+    times finer (``ms_downsample // grid``, at least 1); None when the check is off, the fit's model is already that (or finer), or
     ``model = "scene"`` (the scene's render settings are then the model by the user's word: a target
     rendered with them)."""
     n = options.uncertainty_model_check_n
@@ -88,6 +88,8 @@ def model_check_settings(settings, options: FitOptions, sky):
     if n == 0 or options.model == "scene" or (settings.multiple_scattering == "discrete_ordinates"
                                               and settings.ordinates_n >= n and settings.ms_downsample <= downsample):
         return None
+    if settings.multiple_scattering == "discrete_ordinates":  # never coarser in angle than the fit itself
+        n = max(n, int(settings.ordinates_n))
     full = fit_render_settings(settings, options.replace(model="full", ms_method="discrete_ordinates", ordinates_n=n),
                                sky)
     return dataclasses.replace(full, ordinates_tol=min(settings.ordinates_tol, 1e-4), ms_downsample=downsample)
