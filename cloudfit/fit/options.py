@@ -175,8 +175,9 @@ class FitOptions(Schema):
     uncertainty_model_check_grid: int = key(2, (
         "the model-error check's multiple-scattering grid is this many times finer than the fit's (render.ms_downsample "
         "// this, at least 1: the density's own grid; 1 = the fit's grid; at ms_downsample 1 and n = 6 a render cost about "
-        "10x the fit's n = 4 one on the fit's grid on the three-view clouds, once per view at the end): on the three-view Mitsuba targets the "
-        "solve's grid, not its angular resolution, was the model's main error (docs/multiple-scattering.md)"), ge=1, le=8)
+        "10x the fit's n = 4 one on the fit's grid on the three-view clouds, once per view at the end): on the "
+        "three-view Mitsuba targets the solve's grid, not its angular resolution, was the model's main error "
+        "(docs/multiple-scattering.md)"), ge=1, le=8)
     noise_block_px: int = key(8, (
         "side (full size) of the residual blocks over which the fit's noise is taken as correlated"), unit="px", ge=1, le=256)
     photo_fov_deg: float = key(45.0, "photos: vertical field of view of the default camera", unit="deg", ge=1.0, le=170.0)

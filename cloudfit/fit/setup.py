@@ -80,9 +80,9 @@ def model_check_settings(settings, options: FitOptions, sky):
     """The render settings of the uncertainties' model-error check: the final settings with the
     orders >= 2 and the sky light by discrete ordinates at ``uncertainty_model_check_n`` (or the
     fit's own n where that is higher) on a multiple-scattering grid ``uncertainty_model_check_grid``
-    times finer (``ms_downsample // grid``, at least 1); None when the check is off, the fit's model is already that (or finer), or
-    ``model = "scene"`` (the scene's render settings are then the model by the user's word: a target
-    rendered with them)."""
+    times finer (``ms_downsample // grid``, at least 1); None when the check is off, the fit's model
+    is already that (or finer), or ``model = "scene"`` (the scene's render settings are then the model
+    by the user's word: a target rendered with them)."""
     n = options.uncertainty_model_check_n
     downsample = max(1, int(settings.ms_downsample) // int(options.uncertainty_model_check_grid))
     if n == 0 or options.model == "scene" or (settings.multiple_scattering == "discrete_ordinates"
