@@ -296,3 +296,29 @@ def test_g_undetermined_where_the_free_stage_ends_reruns_the_stage_with_g_held(m
     assert len(calls) == 3  # start, end, final posterior: no second rerun
     det = r.uncertainty["_meta"]["determination"]["g"]
     assert det["held"] and "where a pass with g free ended" in det["statement"]
+
+
+def test_a_model_check_over_the_memory_budget_is_skipped_and_the_posterior_kept(monkeypatch):
+    """The check's finer solve (n = 6 on the density's own grid) over the budget: the fit still
+    reports the posterior's sigmas, without a model shift, and says the check was skipped. Only the
+    check's solve (72 directions) is refused; the fit's own (n = 2, 8 directions) is not."""
+    import forward.budget as budget
+
+    real = budget.check_memory
+
+    def refuse_the_check(estimate_bytes, what, setting):
+        if "x 72 directions" in what:
+            raise budget.MemoryBudgetError(f"{what}: refused by the test")
+        return real(estimate_bytes, what, setting)
+
+    monkeypatch.setattr(budget, "check_memory", refuse_the_check)
+    sd = random_cloud_scene(2, n_balls=2, size=24, resolution=16, multiple_scattering="discrete_ordinates")
+    sd["render"].update(sky_elements=6, ordinates_n=2)
+    t = render_scene_target(sd, name="tiny_check")
+    r = fit(t, FitOptions(levels=1, iters=[0, 5], max_balls=4, free=["g"], ms_method="discrete_ordinates",
+                          ordinates_n=2, checkpoint_every=0, grow=False, prune=False, hold_g_below_information=0.0),
+            progress=False)
+    g = r.uncertainty["g"]
+    assert math.isfinite(g["sigma"]) and g["sigma"] > 0 and "model_shift" not in g
+    check = r.uncertainty["_meta"]["model_check"]
+    assert check["error"].startswith("model check skipped: MemoryBudgetError") and "refused by the test" in check["error"]
