@@ -322,3 +322,5 @@ def test_a_model_check_over_the_memory_budget_is_skipped_and_the_posterior_kept(
     assert math.isfinite(g["sigma"]) and g["sigma"] > 0 and "model_shift" not in g
     check = r.uncertainty["_meta"]["model_check"]
     assert check["error"].startswith("model check skipped: MemoryBudgetError") and "refused by the test" in check["error"]
+    assert "model check skipped" in r.summary()  # the user is told the sigmas lack the model's error
+    assert r.info["final_model"]["ordinates_interpolation"] == "quadratic" and r.info["final_model"]["ms_downsample"] == 2

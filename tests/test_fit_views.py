@@ -202,6 +202,8 @@ def test_a_three_view_fit_reports_its_last_stage_model():
     opts = FitOptions(iters=[2, 2], levels=1, uncertainty=False, poor_fit_rmse=0, grow=False, prune=False)
     r3 = fit(views, opts, progress=False)
     assert r3.status.name == "max_iterations"
-    assert r3.info["final_model"] == dict(multiple_scattering="discrete_ordinates", ordinates_n=4, sky_elements=6)
+    assert r3.info["final_model"] == dict(multiple_scattering="discrete_ordinates", ordinates_n=4,
+                                          ordinates_interpolation="quadratic", ms_downsample=2, sky_elements=6)
     single = fit(views, opts.replace(model="single"), progress=False)
-    assert single.info["final_model"] == dict(multiple_scattering="none", ordinates_n=None, sky_elements=0)
+    assert single.info["final_model"] == dict(multiple_scattering="none", ordinates_n=None, ordinates_interpolation=None,
+                                              ms_downsample=2, sky_elements=0)

@@ -550,6 +550,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     ordinates = final_settings.multiple_scattering == "discrete_ordinates"
     info["final_model"] = dict(multiple_scattering=final_settings.multiple_scattering,
                                ordinates_n=int(final_settings.ordinates_n) if ordinates else None,
+                               ordinates_interpolation=final_settings.ordinates_interpolation if ordinates else None,
+                               ms_downsample=int(final_settings.ms_downsample),
                                sky_elements=int(final_settings.sky_elements))
     if last_objective is not None and last_objective[1] == n_stages - 1 and last_u is not None:
         final_obj = last_objective[0]

@@ -94,6 +94,8 @@ class FitResult:
                              f"{': model-limited' if u.get('model_limited') else ''})")
                 lines.append(f"{k} = {u['value']:.4f} +- {u['sigma']:.2g}{extra}")
         meta = self.uncertainty.get("_meta", {})
+        if "error" in meta.get("model_check", {}):  # the sigmas above are the posterior's alone
+            lines.append(f"{meta['model_check']['error']} (the sigmas are the posterior's, without the model's error)")
         for q, d in meta.get("determination", {}).items():
             frac = d.get("information_fraction")
             lines.append(f"{q}: {d['statement']}" + (
