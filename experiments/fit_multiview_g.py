@@ -226,6 +226,17 @@ def montage(seed: int, sub: str = "fit") -> Path | None:
     return path
 
 
+def write_rows(path: Path, rows: list) -> None:
+    """Write ``rows`` (dicts) to the CSV at ``path`` atomically, the columns the union of their keys
+    in first-seen order (a row without a column leaves it empty)."""
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(rows)
+
+
 def _csv_value(text: str):
     """A value of an earlier table's row: bool, int, float or the string."""
     if text in ("True", "False"):
@@ -255,12 +266,7 @@ def table(sub: str = "fit") -> None:
     rows = [by_seed[k] for k in sorted(by_seed)]
     if not rows:
         return
-    fields = list(dict.fromkeys(k for r in rows for k in r))
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields, restval="")
-            w.writeheader()
-            w.writerows(rows)
+    write_rows(path, rows)
     for r in rows:
         print(f"seed {r['seed']} ({r['phase'][:2]}, {r['sky']}): g {r['g_fit']:.3f} +- {r['g_sigma']:.3f} "
               f"(true {r['g_true']:.3f}, error {r['g_error']:+.3f}), tau {r['tau_fit']:.1f} +- {r['tau_sigma']:.1f} "

@@ -51,7 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-from fit_multiview_g import OUT, VIEW_NAMES, view_scores  # noqa: E402
+from fit_multiview_g import OUT, VIEW_NAMES, view_scores, write_rows  # noqa: E402
 
 from cloudfit.fsutil import atomic_path  # noqa: E402
 
@@ -204,14 +204,7 @@ def merge(path: Path, rows: list, keys: tuple) -> None:
         with open(path, newline="") as f:
             old = list(csv.DictReader(f))
     new_keys = {tuple(str(r[k]) for k in keys) for r in rows}
-    kept = [r for r in old if tuple(r[k] for k in keys) not in new_keys]
-    allr = kept + rows
-    fields = list(dict.fromkeys(k for r in allr for k in r))
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields, restval="")
-            w.writeheader()
-            w.writerows(allr)
+    write_rows(path, [r for r in old if tuple(r[k] for k in keys) not in new_keys] + rows)
 
 
 def summary() -> None:

@@ -272,7 +272,7 @@ class SweepGeometry:
                 # the radiance and the source at the characteristic's foot: ``interpolation``; the
                 # extinction there bilinearly (positive, so that the attenuation stays <= 1)
                 W = _stencil_weights(db, interpolation)[:, :, None] * _stencil_weights(dc, interpolation)[:, None, :]
-                W_lin = _stencil_weights(db)[:, :, None] * _stencil_weights(dc)[:, None, :]  # (Kg, 3, 3)
+                W_lin = _stencil_weights(db, "linear")[:, :, None] * _stencil_weights(dc, "linear")[:, None, :]
                 perm = [a] + others
                 sig = sigma.permute(*perm)  # (n, nb, nc)
                 if sign < 0:

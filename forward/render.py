@@ -22,6 +22,7 @@ import torch
 from forward.camera import PinholeCamera
 from forward.grid import DensityGrid, sample_grid
 from forward.lights import ConstantSky, Medium, Sun, constant_sky_radiance
+from forward.ordinates import INTERPOLATIONS as ORDINATES_INTERPOLATIONS
 from forward.phase import phase_function
 from forward.raymarch import composite, ray_box_interval, ray_samples
 from forward.transmittance import optical_depth_towards
@@ -97,8 +98,8 @@ class RenderSettings:
             raise ValueError(f"render.ordinates_n must be in 2..16, got {self.ordinates_n}")
         if not 0.0 < self.ordinates_tol < 1.0:
             raise ValueError(f"render.ordinates_tol must be in (0, 1), got {self.ordinates_tol}")
-        if self.ordinates_interpolation not in ("quadratic", "linear"):
-            raise ValueError(f"render.ordinates_interpolation must be 'quadratic' or 'linear', "
+        if self.ordinates_interpolation not in ORDINATES_INTERPOLATIONS:
+            raise ValueError(f"render.ordinates_interpolation must be one of {ORDINATES_INTERPOLATIONS}, "
                              f"got {self.ordinates_interpolation!r}")
         if not 0.0 < self.tolerance < 1.0:
             raise ValueError(f"render.tolerance must be in (0, 1), got {self.tolerance}")
