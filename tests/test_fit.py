@@ -412,10 +412,11 @@ def test_max_balls_defaults_by_target_kind():
 @pytest.mark.skipif(not (PHOTOS / "ccsn_Cu-N083.jpg").is_file(), reason="shared photos not present")
 def test_a_photo_packs_up_to_its_own_ball_cap():
     """Cu-N083 (four cumulus over half the frame) at 64 px needs more than 24 discs for 97 % of its
-    cloud mask: the photo default packs 32, an explicit max_balls = 24 stops at 24."""
+    cloud mask: the photo default packs 39, an explicit max_balls = 24 stops at 24 (32 at 57 px, the
+    integer-factor size of before 2026-12-24)."""
     from cloudfit.fit.setup import build_model, initial_state
 
     target = load_target(PHOTOS / "ccsn_Cu-N083.jpg", max_size=64, kind="photo")
     model, base, _ = build_model(target, FitOptions())
     counts = [initial_state(target, model, base, opts)[2]["initial_balls"] for opts in (FitOptions(), FitOptions(max_balls=24))]
-    assert counts == [32, 24]
+    assert counts == [39, 24]

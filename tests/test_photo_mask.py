@@ -98,3 +98,26 @@ def test_real_photos():
     assert ndimage.label(cloud)[1] >= 4 and not ignore.any()
     cloud, ignore, _ = masks("ccsn_Cu-N091.jpg")  # one cumulus in a pale blue sky
     assert ndimage.label(cloud)[1] == 1 and 0.1 < cloud.mean() < 0.3
+
+
+def test_area_downsample_fractional_factor_is_an_exact_box_filter():
+    """A 400 px photo goes to 256 px (an integer factor gave 200): every output pixel is the mean of
+    the input over its exact footprint (factor 25/16: the same as repeating each pixel 16 x 16
+    times and taking 25 x 25 block means), the image mean is kept, and an integer factor is the
+    plain block mean."""
+    from cloudfit.fit.targets import area_downsample
+
+    rng = np.random.default_rng(1)
+    img = rng.random((400, 300, 3))
+    out, f = area_downsample(img, 256)
+    assert out.shape == (256, 192, 3) and f == pytest.approx(400 / 256)
+    fine = np.repeat(np.repeat(img, 16, 0), 16, 1)
+    ref = fine.reshape(256, 25, 192, 25, 3).mean((1, 3))
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12)
+    assert out.mean() == pytest.approx(img.mean(), rel=1e-12)
+    sq = rng.random((400, 400, 3))
+    block, f4 = area_downsample(sq, 100)
+    assert f4 == 4.0
+    np.testing.assert_allclose(block, sq.reshape(100, 4, 100, 4, 3).mean((1, 3)), rtol=0, atol=1e-15)
+    same, f1 = area_downsample(sq, 512)
+    assert f1 == 1.0 and same is sq

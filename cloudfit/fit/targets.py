@@ -15,14 +15,13 @@ Masks (H, W):
 * A mask file (PNG/JPEG, any size, resized with nearest neighbour) overrides both: grey level
   >= 192 cloud, <= 63 sky, in between ignore.
 
-Photos are area-downsampled so that the longer edge is at most ``max_size`` pixels (default 128);
+Photos are area-downsampled so that the longer edge is ``max_size`` pixels (default 128);
 their sky is a fixed background image: the photo itself on sky pixels and, behind the cloud, a
 quadratic polynomial in the pixel coordinates fitted per channel to the sky pixels (linear).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -76,16 +75,32 @@ class Target:
         return int(self.cloud.sum()) >= max(4, int(1e-3 * self.cloud.size))
 
 
-def area_downsample(img: np.ndarray, max_size: int) -> tuple[np.ndarray, int]:
-    """Box-filter downsample by an integer factor so the longer edge is <= max_size."""
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) box-filter weights: output pixel j averages the input over [j, j + 1) x n_in / n_out,
+    the input pixels weighted by their overlap with it (each row sums to 1)."""
+    edges = np.arange(n_out + 1, dtype=np.float64) * (n_in / n_out)
+    i = np.arange(n_in, dtype=np.float64)[None, :]
+    w = np.clip(np.minimum(edges[1:, None], i + 1.0) - np.maximum(edges[:-1, None], i), 0.0, None)
+    return w / w.sum(1, keepdims=True)
+
+
+def area_downsample(img: np.ndarray, max_size: int) -> tuple[np.ndarray, float]:
+    """Box-filter (area-average) an image (H, W, ...) down so its longer edge is ``max_size`` pixels
+    (the shorter edge rounded to the nearest pixel, at least 1); smaller images are returned as they
+    are. Fractional factors average each output pixel over its exact footprint, so a 400 px photo
+    can be fitted at 256 px (an integer factor would give 200). Returns (image, factor = H / H_out)."""
     H, W = img.shape[:2]
-    f = max(1, math.ceil(max(H, W) / max_size))
-    if f == 1:
-        return img, 1
-    H2, W2 = H // f, W // f
-    x = img[: H2 * f, : W2 * f]
-    x = x.reshape(H2, f, W2, f, *img.shape[2:]).mean(axis=(1, 3))
-    return x, f
+    if max(H, W) <= max_size:
+        return img, 1.0
+    scale = max_size / max(H, W)
+    H2, W2 = max(1, round(H * scale)), max(1, round(W * scale))
+    if H % H2 == 0 and W % W2 == 0 and H // H2 == W // W2:  # an integer factor: plain block means
+        f = H // H2
+        x = img.reshape(H2, f, W2, f, *img.shape[2:]).mean(axis=(1, 3))
+        return x, float(f)
+    x = np.einsum("ih,hw...->iw...", _area_weights(H, H2), img)
+    x = np.einsum("jw,iw...->ij...", _area_weights(W, W2), x)
+    return x, H / H2
 
 
 def render_mask_from_image(img: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -159,7 +174,7 @@ def load_target(path: str | Path, scene: str | Path | SceneConfig | None = None,
             target (its metaballs are ignored). Without it a PNG/JPEG is treated as a photo and an EXR
             is refused (unless ``kind = "photo"``).
         mask: optional mask image overriding the automatic cloud/sky mask.
-        max_size: photos are area-downsampled to at most this many pixels on the longer edge.
+        max_size: photos larger than this are area-downsampled to this many pixels on the longer edge.
         kind: "auto" (render if a scene is given, else photo), "render" or "photo".
     """
     from cloudfit.imageio import read_exr, read_image_linear
