@@ -31,7 +31,22 @@ from cloudfit.fit.report import side_by_side  # noqa: E402
 DEFAULT_PHOTOS = ROOT.parent / "shared" / "photos"
 FIELDS = ["photo", "size", "cloud_fraction", "status", "balls", "cloud_rel_rmse", "image_rel_rmse", "ssim", "cloud_ssim",
           "g", "g_sigma", "albedo", "optical_thickness", "optical_thickness_sigma", "exposure_stops", "sun_elevation_deg",
-          "sun_azimuth_deg", "time_s", "message"]
+          "sun_azimuth_deg", "time_s", "passes", "message"]
+
+
+def pass_summary(info: dict) -> str:
+    """The full-size stage's passes (final_structure_rounds, detail_balls): 'balls:cloud RMSE' each,
+    '*' on the one kept, '+d' after the fractal-detail round; empty with one pass."""
+    rec = info.get("final_structure_rounds") or {}
+    passes = rec.get("passes") or []
+    best = rec.get("best", {}).get("pass_index")
+    after = rec.get("detail", {}).get("after_pass")
+    out = []
+    for i, p in enumerate(passes):
+        r = p.get("cloud_rel_rmse")
+        out.append(f"{'+d ' if after is not None and i == after + 1 else ''}{p['balls']}:"
+                   f"{'-' if r is None else f'{r:.4f}'}{'*' if i == best else ''}")
+    return " ".join(out)
 
 
 def main(argv=None) -> int:
@@ -68,7 +83,7 @@ def main(argv=None) -> int:
                    exposure_stops=float(s.exposure_stops) if s is not None else None,
                    sun_elevation_deg=float(s.sun_elevation_deg) if s is not None else None,
                    sun_azimuth_deg=float(s.sun_azimuth_deg) if s is not None else None, time_s=dt,
-                   message=res.message)
+                   passes=pass_summary(res.info), message=res.message)
         rows.append(row)
         if res.fit_image is not None:
             side_by_side(Path(args.img_dir) / f"fit_photo_{p.stem}.png", target.image, res.fit_image, target.weight)

@@ -26,7 +26,7 @@ from cloudfit.fit.setup import (
     photo_camera,
     pinned_auto_settings,
 )
-from cloudfit.fit.structure import structure_round
+from cloudfit.fit.structure import detail_round, structure_round
 from cloudfit.fit.targets import Target
 from cloudfit.fit.uncertainty import uncertainties
 from forward.budget import MemoryBudgetError
@@ -303,14 +303,20 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             u_prior=None if u_prior_ is None else u_prior_.clone(), stage_loss0=stage_loss0_, prior_weight=prior_weight_,
             history=history, structure=structure, elapsed=elapsed(), info=info, evaluations=total_evals))
 
-    def image_loss(st, stage):
-        """The image part of the stage's loss at st (all views), for comparing starts."""
+    def image_loss(st, stage, with_rmse: bool = False):
+        """The image part of the stage's loss at st (all views), for comparing starts; with
+        ``with_rmse`` also (at full size) view 0's cloud relative RMSE: (loss, rmse)."""
         from cloudfit.fit.views import objective_views
 
         prm = FitParameters.for_state(stage_free(stage), st, **param_kw)
+        loss, rmse = 0.0, None
         with torch.no_grad():
-            return sum(float(v.loss_fn.total(v.image(prm.pack(st))[0]))
-                       for v in objective_views(objective_for(st, prm, stage)))
+            for i, v in enumerate(objective_views(objective_for(st, prm, stage))):
+                img = v.image(prm.pack(st))[0]
+                loss += float(v.loss_fn.total(img))
+                if with_rmse and i == 0 and stage_level(stage) == 0:
+                    rmse = relative_rmse(img.double().numpy(), target.image, target.cloud & (target.weight > 0))
+        return (loss, rmse) if with_rmse else loss
 
     def thickness_starts(main_state, n_iters):
         """One view of a thick cloud has a thin-cloud local minimum (backlit, bright sky): run the
@@ -354,18 +360,20 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                         f"image loss of {[t['scale'] for t in trials]}"))
         return states[best]
 
-    def final_round(st) -> bool:
-        """After a pass of the last stage (``final_structure_rounds``): keep the pass with the lowest
-        image loss so far, then, while rounds are left and the time limit leaves room for the round
-        and one more pass, a prune/grow round at full size. True, with ``state`` replaced, where the
-        round changed the balls (the last stage is then run again from them). When no round follows,
-        ``state`` becomes the best pass's (a round whose balls did not pay is undone). What was done
-        is in ``info["final_structure_rounds"]``, so in the checkpoint and the report."""
+    def final_round(st, stopped: bool = False) -> bool:
+        """After a pass of the last stage (``final_structure_rounds``, ``detail_balls``): keep the pass
+        with the lowest image loss so far, then, while rounds are left and the time limit leaves room
+        for the round and one more pass, a prune/grow round at full size, and after those the fractal
+        detail round (``structure.detail_round``, once). True, with ``state`` replaced, where the
+        round changed the balls (the last stage is then run again from them). When no round follows
+        (or ``stopped``: the time limit ended the pass), ``state`` becomes the best pass's (a round
+        whose balls did not pay is undone). What was done is in ``info["final_structure_rounds"]``,
+        so in the checkpoint and the report."""
         nonlocal state
         last = n_stages - 1
         rec = info.setdefault("final_structure_rounds", dict(done=0, passes=[]))
-        loss_now = image_loss(st, last)
-        rec["passes"].append(dict(balls=st.num_balls, image_loss=loss_now))
+        loss_now, rmse_now = image_loss(st, last, with_rmse=True)
+        rec["passes"].append(dict(balls=st.num_balls, image_loss=loss_now, cloud_rel_rmse=rmse_now))
         best = rec.get("best")
         if best is None or loss_now < best["image_loss"]:
             best = rec["best"] = dict(image_loss=loss_now, pass_index=len(rec["passes"]) - 1, state=st.to_json())
@@ -380,9 +388,21 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                                                 f"loss ({best['image_loss']:.4g} against {loss_now:.4g} now); {why}"))
             return False
 
-        if rec["done"] >= options.final_structure_rounds:
-            return keep_best("no rounds left")
+        if stopped:
+            return keep_best("the time limit ended the last pass")
         pass_s = elapsed() - stage_t0
+        if rec["done"] >= options.final_structure_rounds or not (options.prune or options.grow):
+            if options.detail_balls <= 0 or "detail" in rec:
+                return keep_best("no rounds left")
+            if time_limit is not None and elapsed() + 1.5 * pass_s > time_limit:
+                rec["detail"] = dict(skipped="the time limit would be passed")
+                return keep_best("no room for the detail round: the time limit would be passed")
+            state, added = detail_round(st, options, structure, last, options.seed)
+            rec["detail"] = dict(added=added, after_pass=len(rec["passes"]) - 1)
+            if not added:
+                return keep_best("the detail round added no ball")
+            checkpoint(last, 0, state, None, None, None, None)
+            return True
         if time_limit is not None and elapsed() + 1.5 * pass_s > time_limit:
             rec["skipped"] = "the time limit would be passed"
             return keep_best(rec["skipped"])
@@ -501,6 +521,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             state = params.unpack(u_final, state).detach()
             last_u = u_final
             if stop:
+                if (stage == n_stages - 1 and status == FitStatus.time_limit
+                        and "best" in info.get("final_structure_rounds", {})):
+                    final_round(state, stopped=True)  # a later pass cut short: the best pass is the result
                 break
             if stage == n_stages - 1 and "g" in params.free and g_left_to_prior_at_end(objective, u_final):
                 # the image does not determine the g this stage ended at: the stage again from its start,
@@ -512,7 +535,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     continue
                 info["g_hold"].update(held=False, value=info["g_hold"]["g_at_end_of_free_stage"],
                                       rerun="skipped: the time limit would be passed")
-            if (stage == n_stages - 1 and options.final_structure_rounds > 0 and (options.prune or options.grow)
+            if (stage == n_stages - 1 and ((options.final_structure_rounds > 0 and (options.prune or options.grow))
+                                           or options.detail_balls > 0)
                     and final_round(state)):
                 continue  # the full-size stage again, from the new balls
             if converged and stage == n_stages - 1:

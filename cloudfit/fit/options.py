@@ -149,6 +149,13 @@ class FitOptions(Schema):
         "after the full-size stage, this many more prune/grow rounds at full size, each followed by the full-size stage again "
         "from where it ended (only where the round changed the balls); the pass with the lowest image loss is the result. "
         "The coarse stages' rounds see the cloud at 1/2 and 1/4 size"), ge=0, le=8)
+    detail_balls: int = key(0, (
+        "after the full-size stage (and its final_structure_rounds), grow this many child balls by the paper's fractal "
+        "process on the fitted cloud's surface (cloudfit.modelling.grow, one level; not counted against max_balls) and run "
+        "the full-size stage once more with them free; kept only where that pass lowers the image loss (0 = off)"), ge=0, le=512)
+    detail_radius_ratio: float = key(0.35, "detail_balls: child radius / the fitted balls' mean radius", gt=0.0, le=1.0)
+    detail_density_ratio: float = key(0.5, "detail_balls: child centre density / the fitted balls' mean density", gt=0.0,
+                                      le=2.0)
     reg_weight: float = key(1e-9, "ridge weight on the unconstrained vector's change", ge=0.0)
     checkpoint_every: int = key(10, "checkpoint every this many iterations (0 = only at stage ends)", ge=0)
     time_limit_s: float = key(900.0, "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)",

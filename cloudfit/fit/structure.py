@@ -1,5 +1,6 @@
 """Model selection between a fit's stages: prune the balls the image does not need, grow new ones
-on the under-covered or badly fitted cloud pixels (see ``cloudfit.fit``)."""
+on the under-covered or badly fitted cloud pixels (see ``cloudfit.fit``); after the full-size stage,
+grow fractal detail on the fitted cloud's surface (``detail_round``)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from cloudfit.fit.options import FitOptions
 from cloudfit.fit.setup import level_resolution
 from cloudfit.fit.targets import Target
 
-__all__ = ["structure_round"]
+__all__ = ["structure_round", "detail_round"]
 
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
@@ -118,3 +119,43 @@ def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, d
     state = state.with_balls(torch.cat([state.centres, c]), torch.cat([state.radii, r]),
                              torch.cat([state.densities, d]))
     return state, discs
+
+
+def detail_round(state, options: FitOptions, log: list, stage: int, seed: int):
+    """Fractal detail on the fitted surface: ``options.detail_balls`` child balls grown by the paper's
+    process (``cloudfit.modelling.grow``, one level) on the isosurface of the fitted balls, to be
+    fitted with them in the next pass of the full-size stage.
+
+    The surface is the field's level ``0.1 x`` the balls' mean density (where a lone ball of that
+    density ends); children are seeded uniformly by area (no upward bias, no flat base: the fit's
+    frame need not have z up), their radii ``detail_radius_ratio x`` the balls' mean radius (jitter
+    +-30 %), centres on the surface (moved along the outward normal by -0.125..+0.375 radii), densities
+    ``detail_density_ratio x`` the mean density. Deterministic in ``seed``. Returns (state, added)."""
+    from cloudfit.modelling import GrowthConfig, Metaballs, grow
+
+    n = int(options.detail_balls)
+    B = state.num_balls
+    if n <= 0 or B == 0:
+        return state, 0
+    c, r, d = (x.detach().double().cpu().numpy() for x in (state.centres, state.radii, state.densities))
+    keep = d > 0
+    if not keep.any():
+        return state, 0
+    base = Metaballs(c[keep], r[keep], d[keep])
+    cfg = GrowthConfig(levels=1, n_balls=len(base) + n, radius_ratio=float(options.detail_radius_ratio),
+                       radius_jitter=0.3, radius_shrink=0.0, density_ratio=float(options.detail_density_ratio),
+                       density_jitter=0.1, normal_offset=0.125, flat_bottom=0.0, upward_bias=0.0,
+                       iso_level=0.1 * float(base.densities.mean()), mc_resolution=64)
+    grown = grow(base, cfg, seed=int(seed))[-1]
+    kids = slice(len(base), len(grown))
+    like = state.centres
+    to = dict(dtype=like.dtype, device=like.device)
+    state = state.with_balls(torch.cat([state.centres, torch.tensor(np.array(grown.centres[kids]), **to)]),
+                             torch.cat([state.radii, torch.tensor(np.array(grown.radii[kids]), **to)]),
+                             torch.cat([state.densities, torch.tensor(np.array(grown.densities[kids]), **to)]))
+    log.append(dict(stage=stage, action="detail", added=n, now=state.num_balls,
+                    radius_km=round(float(grown.radii[kids].mean()), 5),
+                    criterion=(f"fractal growth (cloudfit.modelling.grow, one level) on the fitted balls' isosurface, "
+                               f"radius ratio {options.detail_radius_ratio:g}, density ratio {options.detail_density_ratio:g}, "
+                               f"seed {seed}")))
+    return state, n

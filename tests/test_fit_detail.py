@@ -1,0 +1,94 @@
+"""The fractal-detail round after the full-size stage (``FitOptions.detail_balls``,
+``cloudfit.fit.structure.detail_round``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cloudfit.fit import FitOptions, fit
+from cloudfit.fit.params import CloudState
+from cloudfit.fit.structure import detail_round
+from forward.metaballs import metaball_density
+
+from test_fit import quick, tiny_target
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def _state(centres, radii, densities):
+    d = torch.float64
+    z = torch.tensor(0.0, dtype=d)
+    return CloudState(torch.tensor(centres, dtype=d), torch.tensor(radii, dtype=d), torch.tensor(densities, dtype=d),
+                      g=z + 0.85, albedo=z + 0.999, extinction_scale=z + 30.0, sun_elevation_deg=z + 40.0,
+                      sun_azimuth_deg=z, exposure_stops=z, white_balance=torch.zeros(2, dtype=d), sky_scale=z + 1.0)
+
+
+def test_detail_children_sit_on_the_fitted_surface():
+    """The children are the requested number, their radii detail_radius_ratio x the mean radius
+    (jitter +-30 %), their densities detail_density_ratio x the mean (+-10 %), and their centres on
+    the parents' isosurface at 0.1 x the mean density: the parents' field there lies between the
+    field one child radius x 0.375 outside and 0.125 inside a lone ball's surface (a lone ball:
+    exact shell radii of the Wyvill kernel), and the same seed gives the same children."""
+    st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
+    opts = FitOptions(detail_balls=40, detail_radius_ratio=0.3, detail_density_ratio=0.5)
+    log: list = []
+    new, added = detail_round(st, opts, log, stage=2, seed=4)
+    assert added == 40 and new.num_balls == 41 and log[-1]["action"] == "detail"
+    torch.testing.assert_close(new.centres[:1], st.centres)  # the parents are untouched
+    kids_c, kids_r, kids_d = new.centres[1:], new.radii[1:], new.densities[1:]
+    assert float(kids_r.min()) >= 0.3 * 0.5 * 0.7 - 1e-12 and float(kids_r.max()) <= 0.3 * 0.5 * 1.3 + 1e-12
+    assert float(kids_d.min()) >= 0.5 * 2.0 * 0.9 - 1e-12 and float(kids_d.max()) <= 0.5 * 2.0 * 1.1 + 1e-12
+    # a lone ball of density 2: the surface where 2 f(r^2 / R^2) = 0.2
+    from cloudfit.modelling import iso_radius_fraction
+
+    r_iso = 0.5 * iso_radius_fraction(0.1)
+    dist = torch.linalg.vector_norm(kids_c - st.centres[0], dim=-1)
+    # marching cubes on 64 voxels over the ball puts the surface within ~half a voxel (0.016 km)
+    lo = r_iso - 0.125 * kids_r - 0.02
+    hi = r_iso + 0.375 * kids_r + 0.02
+    assert bool(((dist >= lo) & (dist <= hi)).all()), (dist - r_iso).tolist()
+    field = metaball_density(kids_c, st.centres, st.radii, st.densities)
+    assert float(field.min()) > 0.0  # none beyond the parent's support
+    again, _ = detail_round(st, opts, [], stage=2, seed=4)
+    torch.testing.assert_close(again.centres, new.centres, rtol=0, atol=0)
+    other, _ = detail_round(st, opts, [], stage=2, seed=5)
+    assert not torch.equal(other.centres, new.centres)
+
+
+def test_detail_round_off_adds_nothing():
+    st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
+    new, added = detail_round(st, FitOptions(), [], stage=0, seed=0)
+    assert added == 0 and new is st
+
+
+def test_fit_with_detail_keeps_the_better_pass_and_resumes(tmp_path):
+    """``detail_balls``: after the full-size stage the children are grown and the stage runs once
+    more; the result is the pass with the lower image loss (measured on this target: the pass with
+    the children ends at a higher loss, so the plain fit's cloud is the result, bit for bit), and a
+    fit killed inside the detail pass resumes to the same end."""
+    target = tiny_target(3, n=6, size=32, res=24)
+    plain = fit(target, quick(iters=[8, 8], max_balls=12), progress=False)
+    opts = quick(iters=[8, 8], max_balls=12, detail_balls=6)
+    ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
+    rec = ref.info["final_structure_rounds"]
+    assert rec["detail"] == dict(added=6, after_pass=0) and len(rec["passes"]) == 2
+    assert rec["passes"][1]["balls"] == rec["passes"][0]["balls"] + 6
+    best = int(np.argmin([p["image_loss"] for p in rec["passes"]]))
+    assert rec["best"]["pass_index"] == best
+    assert ref.iterations == plain.iterations + 8
+    if best == 0:
+        assert ref.num_balls == plain.num_balls
+        torch.testing.assert_close(ref.state.centres, plain.state.centres, rtol=1e-9, atol=1e-12)
+    else:
+        assert ref.num_balls == plain.num_balls + 6
+    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=20)
+    assert len(killed.history) < len(ref.history)
+    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
+    assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
+    for k in ("centres", "radii", "densities", "g", "albedo"):
+        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
