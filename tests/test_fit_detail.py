@@ -77,6 +77,7 @@ def test_fit_with_detail_keeps_the_better_pass_and_resumes(tmp_path):
     ref = fit(target, opts, outdir=tmp_path / "ref", progress=False)
     rec = ref.info["final_structure_rounds"]
     assert rec["detail"] == dict(added=6, after_pass=0) and len(rec["passes"]) == 2
+    assert all(p["cloud_rel_rmse"] > 0 for p in rec["passes"])
     assert rec["passes"][1]["balls"] == rec["passes"][0]["balls"] + 6
     best = int(np.argmin([p["image_loss"] for p in rec["passes"]]))
     assert rec["best"]["pass_index"] == best
@@ -92,3 +93,29 @@ def test_fit_with_detail_keeps_the_better_pass_and_resumes(tmp_path):
     assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
     for k in ("centres", "radii", "densities", "g", "albedo"):
         np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+
+
+def test_detail_children_only_where_a_view_sees_them():
+    """``allowed`` drops children (twice as many are grown, the first allowed kept); ``seen_by_loss``
+    allows a point only where it projects in front of a camera onto a pixel of loss weight > 0."""
+    st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
+    opts = FitOptions(detail_balls=20)
+    log: list = []
+    new, added = detail_round(st, opts, log, stage=2, seed=4, allowed=lambda p: (p[:, 2] >= 1.0).numpy())
+    assert added == 20 and bool((new.centres[1:, 2] >= 1.0).all())
+    assert log[-1]["grown"] == 40 and log[-1]["not_seen_by_the_loss"] > 0
+
+    from cloudfit.fit.setup import build_model
+    from cloudfit.fit.structure import seen_by_loss
+
+    target = tiny_target(3, n=6, size=32, res=24)
+    model, _, _ = build_model(target, quick())
+    cam = model.camera_for(target.width, target.height)
+    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    fwd = cam.basis()[2]
+    look, behind = cam.look_at, cam.position - fwd
+    assert seen_by_loss([(model, target)])(torch.stack([look, behind])).tolist() == [True, False]
+    px = cam.project(look[None])[0].numpy().astype(int)
+    target.weight = target.weight.copy()
+    target.weight[px[1], px[0]] = 0.0  # that pixel no longer in the loss
+    assert seen_by_loss([(model, target)])(look[None]).tolist() == [False]

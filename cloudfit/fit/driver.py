@@ -26,7 +26,7 @@ from cloudfit.fit.setup import (
     photo_camera,
     pinned_auto_settings,
 )
-from cloudfit.fit.structure import detail_round, structure_round
+from cloudfit.fit.structure import detail_round, seen_by_loss, structure_round
 from cloudfit.fit.targets import Target
 from cloudfit.fit.uncertainty import uncertainties
 from forward.budget import MemoryBudgetError
@@ -397,7 +397,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             if time_limit is not None and elapsed() + 1.5 * pass_s > time_limit:
                 rec["detail"] = dict(skipped="the time limit would be passed")
                 return keep_best("no room for the detail round: the time limit would be passed")
-            state, added = detail_round(st, options, structure, last, options.seed)
+            state, added = detail_round(st, options, structure, last, options.seed,
+                                        seen_by_loss(list(zip(models, targets, strict=True))))
             rec["detail"] = dict(added=added, after_pass=len(rec["passes"]) - 1)
             if not added:
                 return keep_best("the detail round added no ball")

@@ -11,7 +11,7 @@ from cloudfit.fit.options import FitOptions
 from cloudfit.fit.setup import level_resolution
 from cloudfit.fit.targets import Target
 
-__all__ = ["structure_round", "detail_round"]
+__all__ = ["structure_round", "detail_round", "seen_by_loss"]
 
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
@@ -121,7 +121,7 @@ def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, d
     return state, discs
 
 
-def detail_round(state, options: FitOptions, log: list, stage: int, seed: int):
+def detail_round(state, options: FitOptions, log: list, stage: int, seed: int, allowed=None):
     """Fractal detail on the fitted surface: ``options.detail_balls`` child balls grown by the paper's
     process (``cloudfit.modelling.grow``, one level) on the isosurface of the fitted balls, to be
     fitted with them in the next pass of the full-size stage.
@@ -129,8 +129,11 @@ def detail_round(state, options: FitOptions, log: list, stage: int, seed: int):
     The surface is the field's level ``0.1 x`` the balls' mean density (where a lone ball of that
     density ends); children are seeded uniformly by area (no upward bias, no flat base: the fit's
     frame need not have z up), their radii ``detail_radius_ratio x`` the balls' mean radius (jitter
-    +-30 %), centres on the surface (moved along the outward normal by -0.125..+0.375 radii), densities
-    ``detail_density_ratio x`` the mean density. Deterministic in ``seed``. Returns (state, added)."""
+    +-30 %), centres on the surface (moved along the outward normal by -0.125..+0.375 radii),
+    densities ``detail_density_ratio x`` the mean density. ``allowed``: callable((K, 3) float64
+    centres) -> (K,) bool, the children the images constrain (``seen_by_loss``); twice the number
+    is grown and the first allowed ones are kept, so no child hangs where no loss sees it (on a
+    photo's ignored ground). Deterministic in ``seed``. Returns (state, added)."""
     from cloudfit.modelling import GrowthConfig, Metaballs, grow
 
     n = int(options.detail_balls)
@@ -142,20 +145,53 @@ def detail_round(state, options: FitOptions, log: list, stage: int, seed: int):
     if not keep.any():
         return state, 0
     base = Metaballs(c[keep], r[keep], d[keep])
-    cfg = GrowthConfig(levels=1, n_balls=len(base) + n, radius_ratio=float(options.detail_radius_ratio),
+    grown_n = 2 * n if allowed is not None else n
+    cfg = GrowthConfig(levels=1, n_balls=len(base) + grown_n, radius_ratio=float(options.detail_radius_ratio),
                        radius_jitter=0.3, radius_shrink=0.0, density_ratio=float(options.detail_density_ratio),
                        density_jitter=0.1, normal_offset=0.125, flat_bottom=0.0, upward_bias=0.0,
                        iso_level=0.1 * float(base.densities.mean()), mc_resolution=64)
     grown = grow(base, cfg, seed=int(seed))[-1]
-    kids = slice(len(base), len(grown))
+    kc, kr, kd = (np.array(a[len(base):]) for a in (grown.centres, grown.radii, grown.densities))
+    unseen = 0
+    if allowed is not None:
+        ok = np.asarray(allowed(torch.tensor(kc, dtype=torch.float64)), dtype=bool)
+        unseen = int((~ok).sum())
+        idx = np.flatnonzero(ok)[:n]
+        kc, kr, kd = kc[idx], kr[idx], kd[idx]
+    added = int(kr.shape[0])
+    if added == 0:
+        return state, 0
     like = state.centres
     to = dict(dtype=like.dtype, device=like.device)
-    state = state.with_balls(torch.cat([state.centres, torch.tensor(np.array(grown.centres[kids]), **to)]),
-                             torch.cat([state.radii, torch.tensor(np.array(grown.radii[kids]), **to)]),
-                             torch.cat([state.densities, torch.tensor(np.array(grown.densities[kids]), **to)]))
-    log.append(dict(stage=stage, action="detail", added=n, now=state.num_balls,
-                    radius_km=round(float(grown.radii[kids].mean()), 5),
+    state = state.with_balls(torch.cat([state.centres, torch.tensor(kc, **to)]),
+                             torch.cat([state.radii, torch.tensor(kr, **to)]),
+                             torch.cat([state.densities, torch.tensor(kd, **to)]))
+    log.append(dict(stage=stage, action="detail", added=added, now=state.num_balls,
+                    radius_km=round(float(kr.mean()), 5), grown=grown_n, not_seen_by_the_loss=unseen,
                     criterion=(f"fractal growth (cloudfit.modelling.grow, one level) on the fitted balls' isosurface, "
                                f"radius ratio {options.detail_radius_ratio:g}, density ratio {options.detail_density_ratio:g}, "
-                               f"seed {seed}")))
-    return state, n
+                               f"seed {seed}; children whose centres no view's weighted pixels see are dropped")))
+    return state, added
+
+
+def seen_by_loss(views):
+    """views: [(model, target)] -> callable((K, 3) float64 points km) -> (K,) bool numpy: the points
+    in front of some view's camera that project onto one of its pixels with loss weight > 0."""
+
+    def allowed(points: torch.Tensor) -> np.ndarray:
+        ok = np.zeros(points.shape[0], dtype=bool)
+        for model, target in views:
+            cam = model.camera_for(target.width, target.height)
+            cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width,
+                            cam.height)
+            fwd = cam.basis()[2]
+            front = (((points - cam.position) * fwd).sum(-1) > 0).numpy()
+            px = cam.project(points).numpy()
+            ix, iy = np.floor(px[:, 0]).astype(np.int64), np.floor(px[:, 1]).astype(np.int64)
+            inside = front & (ix >= 0) & (ix < target.width) & (iy >= 0) & (iy < target.height)
+            w = np.zeros(points.shape[0])
+            w[inside] = np.asarray(target.weight)[iy[inside], ix[inside]]
+            ok |= inside & (w > 0)
+        return ok
+
+    return allowed
