@@ -37,7 +37,7 @@ def test_detail_children_sit_on_the_fitted_surface():
     st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
     opts = FitOptions(detail_balls=40, detail_radius_ratio=0.3, detail_density_ratio=0.5)
     log: list = []
-    new, added = detail_round(st, opts, log, stage=2, seed=4)
+    new, added = detail_round(st, opts, 40, log, stage=2, seed=4)
     assert added == 40 and new.num_balls == 41 and log[-1]["action"] == "detail"
     torch.testing.assert_close(new.centres[:1], st.centres)  # the parents are untouched
     kids_c, kids_r, kids_d = new.centres[1:], new.radii[1:], new.densities[1:]
@@ -54,15 +54,21 @@ def test_detail_children_sit_on_the_fitted_surface():
     assert bool(((dist >= lo) & (dist <= hi)).all()), (dist - r_iso).tolist()
     field = metaball_density(kids_c, st.centres, st.radii, st.densities)
     assert float(field.min()) > 0.0  # none beyond the parent's support
-    again, _ = detail_round(st, opts, [], stage=2, seed=4)
+    again, _ = detail_round(st, opts, 40, [], stage=2, seed=4)
     torch.testing.assert_close(again.centres, new.centres, rtol=0, atol=0)
-    other, _ = detail_round(st, opts, [], stage=2, seed=5)
+    other, _ = detail_round(st, opts, 40, [], stage=2, seed=5)
     assert not torch.equal(other.centres, new.centres)
+
+
+def test_detail_balls_defaults_by_target_kind():
+    assert FitOptions().detail_balls_for("photo") == 48 and FitOptions().detail_balls_for("render") == 0
+    assert FitOptions(detail_balls=0).detail_balls_for("photo") == 0
+    assert FitOptions(detail_balls=5).detail_balls_for("render") == 5
 
 
 def test_detail_round_off_adds_nothing():
     st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
-    new, added = detail_round(st, FitOptions(), [], stage=0, seed=0)
+    new, added = detail_round(st, FitOptions(), 0, [], stage=0, seed=0)
     assert added == 0 and new is st
 
 
@@ -101,7 +107,7 @@ def test_detail_children_only_where_a_view_sees_them():
     st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
     opts = FitOptions(detail_balls=20)
     log: list = []
-    new, added = detail_round(st, opts, log, stage=2, seed=4, allowed=lambda p: (p[:, 2] >= 1.0).numpy())
+    new, added = detail_round(st, opts, 20, log, stage=2, seed=4, allowed=lambda p: (p[:, 2] >= 1.0).numpy())
     assert added == 20 and bool((new.centres[1:, 2] >= 1.0).all())
     assert log[-1]["grown"] == 40 and log[-1]["not_seen_by_the_loss"] > 0
 

@@ -286,6 +286,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     params = None
     stop = False
     time_limit = options.time_limit_s or None  # 0 = no limit
+    n_detail = options.detail_balls_for(target.kind)  # the fractal-detail round after the full-size stage
 
     def elapsed():
         return elapsed_before + time.perf_counter() - t0
@@ -392,12 +393,12 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             return keep_best("the time limit ended the last pass")
         pass_s = elapsed() - stage_t0
         if rec["done"] >= options.final_structure_rounds or not (options.prune or options.grow):
-            if options.detail_balls <= 0 or "detail" in rec:
+            if n_detail <= 0 or "detail" in rec:
                 return keep_best("no rounds left")
             if time_limit is not None and elapsed() + 1.5 * pass_s > time_limit:
                 rec["detail"] = dict(skipped="the time limit would be passed")
                 return keep_best("no room for the detail round: the time limit would be passed")
-            state, added = detail_round(st, options, structure, last, options.seed,
+            state, added = detail_round(st, options, n_detail, structure, last, options.seed,
                                         seen_by_loss(list(zip(models, targets, strict=True))))
             rec["detail"] = dict(added=added, after_pass=len(rec["passes"]) - 1)
             if not added:
@@ -537,7 +538,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                 info["g_hold"].update(held=False, value=info["g_hold"]["g_at_end_of_free_stage"],
                                       rerun="skipped: the time limit would be passed")
             if (stage == n_stages - 1 and ((options.final_structure_rounds > 0 and (options.prune or options.grow))
-                                           or options.detail_balls > 0)
+                                           or n_detail > 0)
                     and final_round(state)):
                 continue  # the full-size stage again, from the new balls
             if converged and stage == n_stages - 1:

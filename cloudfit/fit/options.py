@@ -30,6 +30,8 @@ DEFAULT_FREE_PHOTO = ("centres", "radii", "densities", "g", "sun", "exposure", "
 #: reached 24 at 12-22 % cloud RMSE; 48 measured in docs/fitting.md, "Photos").
 RENDER_MAX_BALLS = 24
 PHOTO_MAX_BALLS = 48
+#: ``detail_balls`` default for photos (renders: 0): the fractal-detail round's children
+PHOTO_DETAIL_BALLS = 48
 
 Weight = Annotated[float, Field(ge=0.0)]
 Count = Annotated[int, Field(ge=0)]
@@ -149,10 +151,12 @@ class FitOptions(Schema):
         "after the full-size stage, this many more prune/grow rounds at full size, each followed by the full-size stage again "
         "from where it ended (only where the round changed the balls); the pass with the lowest image loss is the result. "
         "The coarse stages' rounds see the cloud at 1/2 and 1/4 size"), ge=0, le=8)
-    detail_balls: int = key(0, (
+    detail_balls: int | None = key(None, (
         "after the full-size stage (and its final_structure_rounds), grow this many child balls by the paper's fractal "
         "process on the fitted cloud's surface (cloudfit.modelling.grow, one level; not counted against max_balls) and run "
-        "the full-size stage once more with them free; kept only where that pass lowers the image loss (0 = off)"), ge=0, le=512)
+        "the full-size stage once more with them free, where the time limit leaves room; kept only where that pass lowers "
+        "the image loss (0 = off; default: 48 for photos, where it lowered the cloud RMSE on the four shared cumulus "
+        "photos it ran on by 0.4-1.3 points, docs/fitting.md; 0 for renders)"), ge=0, le=512)
     detail_radius_ratio: float = key(0.35, "detail_balls: child radius / the fitted balls' mean radius", gt=0.0, le=1.0)
     detail_density_ratio: float = key(0.5, "detail_balls: child centre density / the fitted balls' mean density", gt=0.0,
                                       le=2.0)
@@ -324,6 +328,12 @@ class FitOptions(Schema):
         if self.g_init is not None:
             return float(self.g_init)
         return float(self.prior_g[0]) if self.priors else 0.7
+
+    def detail_balls_for(self, kind: str) -> int:
+        """``detail_balls``, or its default for a target of this kind ("photo" or "render")."""
+        if self.detail_balls is not None:
+            return int(self.detail_balls)
+        return PHOTO_DETAIL_BALLS if kind == "photo" else 0
 
     def max_balls_for(self, kind: str) -> int:
         """``max_balls``, or its default for a target of this kind ("photo" or "render")."""

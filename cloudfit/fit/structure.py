@@ -121,8 +121,8 @@ def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, d
     return state, discs
 
 
-def detail_round(state, options: FitOptions, log: list, stage: int, seed: int, allowed=None):
-    """Fractal detail on the fitted surface: ``options.detail_balls`` child balls grown by the paper's
+def detail_round(state, options: FitOptions, n: int, log: list, stage: int, seed: int, allowed=None):
+    """Fractal detail on the fitted surface: ``n`` child balls (``options.detail_balls_for``) grown by the paper's
     process (``cloudfit.modelling.grow``, one level) on the isosurface of the fitted balls, to be
     fitted with them in the next pass of the full-size stage.
 
@@ -136,7 +136,7 @@ def detail_round(state, options: FitOptions, log: list, stage: int, seed: int, a
     photo's ignored ground). Deterministic in ``seed``. Returns (state, added)."""
     from cloudfit.modelling import GrowthConfig, Metaballs, grow
 
-    n = int(options.detail_balls)
+    n = int(n)
     B = state.num_balls
     if n <= 0 or B == 0:
         return state, 0
