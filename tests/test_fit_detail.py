@@ -125,3 +125,29 @@ def test_detail_children_only_where_a_view_sees_them():
     target.weight = target.weight.copy()
     target.weight[px[1], px[0]] = 0.0  # that pixel no longer in the loss
     assert seen_by_loss([(model, target)])(look[None]).tolist() == [False]
+
+
+def test_prune_unseen_removes_only_unconstrained_balls():
+    """At a fit's end a ball whose centre no weighted pixel sees is removed where the image loss does
+    not need it (here: the loss ignores ball 1 entirely), kept where it does (ball 2 shades seen
+    pixels from outside them), and seen balls are never tested."""
+    from types import SimpleNamespace
+
+    from cloudfit.fit.structure import prune_unseen
+
+    st = _state([[-1.0, 0.0, 1.0], [1.0, 0.0, 1.0], [2.0, 0.0, 1.0]], [0.5, 0.5, 0.5], [1.0, 1.0, 1.0])
+
+    def loss(s):
+        x = s.centres[:, 0]
+        needs_ball_2 = 0.0 if bool((x == 2.0).any()) else 10.0
+        return 1.0 + float(s.densities[x < 0].sum()) + needs_ball_2
+
+    def factory(s):
+        return SimpleNamespace(params=SimpleNamespace(pack=lambda s_: s_), image_only_loss=loss)
+
+    log: list = []
+    out = prune_unseen(st, factory, lambda p: (p[:, 0] < 0).numpy(), FitOptions(), log, stage=2)
+    assert out.centres[:, 0].tolist() == [-1.0, 2.0]
+    assert log[-1]["action"] == "prune unseen" and log[-1]["tested"] == [1, 2] and log[-1]["balls"] == [1]
+    same = prune_unseen(st, factory, lambda p: np.ones(p.shape[0], bool), FitOptions(), [], stage=2)
+    assert same is st

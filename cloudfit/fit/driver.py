@@ -26,7 +26,7 @@ from cloudfit.fit.setup import (
     photo_camera,
     pinned_auto_settings,
 )
-from cloudfit.fit.structure import detail_round, seen_by_loss, structure_round
+from cloudfit.fit.structure import detail_round, prune_unseen, seen_by_loss, structure_round
 from cloudfit.fit.targets import Target
 from cloudfit.fit.uncertainty import uncertainties
 from forward.budget import MemoryBudgetError
@@ -570,6 +570,12 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
 
     if "best" in info.get("final_structure_rounds", {}):
         info["final_structure_rounds"]["best"].pop("state", None)  # the state is the result's
+    if options.prune and status.ok and state is not None and state.num_balls > 1:
+        last = n_stages - 1
+        pruned = prune_unseen(state, lambda s: objective_for(s, FitParameters.for_state(stage_free(last), s, **param_kw), last),
+                              seen_by_loss(list(zip(models, targets, strict=True))), options, structure, last)
+        if pruned.num_balls != state.num_balls:
+            state, last_objective, last_u = pruned, None, None  # the final evaluation starts from this state
     # final evaluation at full size and full grid
     final_settings = pinned_auto_settings(final_settings, model, state, target.width, target.height, full_res, info)
     set_settings(final_settings)

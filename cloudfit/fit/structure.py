@@ -195,3 +195,36 @@ def seen_by_loss(views):
         return ok
 
     return allowed
+
+
+def prune_unseen(state, objective_factory, allowed, options: FitOptions, log: list, stage: int):
+    """At the end of a fit: remove the balls whose centres no view's weighted pixels see
+    (``allowed``, from ``seen_by_loss``) where removing one raises the image loss by less than
+    ``prune_tol`` (each tested alone against the full cloud; never the last ball). A ball that drifted
+    into a photo's ignored ground during the last stage is unconstrained there, costs nothing, and
+    would be drawn in the fitted image; the prune tests between stages cannot catch it."""
+    B = state.num_balls
+    if B <= 1:
+        return state
+    unseen = np.flatnonzero(~np.asarray(allowed(state.centres.detach().double().cpu()), dtype=bool))
+    if unseen.size == 0:
+        return state
+
+    def loss_of(s):
+        obj = objective_factory(s)
+        return obj.image_only_loss(obj.params.pack(s))
+
+    base = loss_of(state)
+    incs = {}
+    for b in unseen.tolist():
+        keep = [i for i in range(B) if i != b]
+        incs[b] = (loss_of(state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])) - base) / max(
+            base, 1e-30)
+    drop = sorted(b for b, inc in incs.items() if inc < options.prune_tol)[: B - 1]
+    log.append(dict(stage=stage, action="prune unseen", tested=sorted(incs), balls=drop,
+                    loss_increase=[float(incs[b]) for b in drop], now=B - len(drop),
+                    criterion=f"centre seen by no view's weighted pixels and relative loss increase < {options.prune_tol}"))
+    if not drop:
+        return state
+    keep = [i for i in range(B) if i not in drop]
+    return state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
