@@ -156,7 +156,8 @@ class FitOptions(Schema):
         "process on the fitted cloud's surface (cloudfit.modelling.grow, one level; not counted against max_balls) and run "
         "the full-size stage once more with them free, where the time limit leaves room; kept only where that pass lowers "
         "the image loss (0 = off; default: 48 for photos, where it lowered the cloud RMSE on the four shared cumulus "
-        "photos it ran on by 0.4-1.3 points, docs/fitting.md; 0 for renders)"), ge=0, le=512)
+        "photos it ran on by 0.4-1.3 points, on Cu-N017 0.2 points more than 50 more iterations without children "
+        "gave, docs/fitting.md; 0 for renders)"), ge=0, le=512)
     detail_radius_ratio: float = key(0.35, "detail_balls: child radius / the fitted balls' mean radius", gt=0.0, le=1.0)
     detail_density_ratio: float = key(0.5, "detail_balls: child centre density / the fitted balls' mean density", gt=0.0,
                                       le=2.0)
