@@ -196,8 +196,9 @@ class FitOptions(Schema):
     photo_pitch_deg: float = key(20.0, "photos: camera pitch above the horizon", unit="deg", ge=-89.0, le=89.0)
     photo_distance_km: float = key(5.0, "photos: distance to the cloud", unit="km", gt=0.0)
     photo_extinction: float = key(30.0, "photos: extinction per unit density", unit="km^-1", gt=0.0)
-    max_size: int = key(128, "photos are downsampled to at most this many pixels on the longer edge", unit="px", ge=8,
-                        le=4096)
+    max_size: int = key(128, (
+        "photos larger than this are area-downsampled (exact box filter) to this many pixels on the longer edge"),
+        unit="px", ge=8, le=4096)
     seed: int = key(0, "random seed")
 
     # -- validation ---------------------------------------------------------------------------
