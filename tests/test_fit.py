@@ -23,6 +23,17 @@ def tiny_target(seed=2, n=3, size=24, res=20):
     return render_scene_target(random_cloud_scene(seed, n_balls=n, size=size, resolution=res), name=f"tiny{seed}")
 
 
+def assert_kill_resume_matches(target, opts, run_dir, ref, stop_after: int):
+    """A fit with ``opts`` killed after ``stop_after`` iterations (checkpoints in ``run_dir``) and
+    resumed ends where the uninterrupted fit ``ref`` ended: same iterations, balls and parameters."""
+    killed = fit(target, opts, outdir=run_dir, progress=False, stop_after=stop_after)
+    assert len(killed.history) < len(ref.history)
+    resumed = fit(target, opts, outdir=run_dir, resume=True, progress=False)
+    assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
+    for k in ("centres", "radii", "densities", "g", "albedo"):
+        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+
+
 def quick(**kw):
     # model = scene: the tiny targets' own renderer (single scattering), so these test the mechanics
     base = dict(levels=1, iters=[10, 15], checkpoint_every=4, uncertainty=False, max_balls=8, model="scene")
@@ -153,12 +164,7 @@ def test_final_structure_rounds_grow_at_full_size_and_resume(tmp_path):
     rec = ref.info["final_structure_rounds"]
     assert rec["done"] == 1 and rec["best"]["pass_index"] == 1  # the second pass fitted better here
     assert [h["stage"] for h in ref.history[-16:]] == [1] * 16
-    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=20)
-    assert len(killed.history) < len(ref.history)
-    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
-    assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
-    for k in ("centres", "radii", "densities", "g", "albedo"):
-        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+    assert_kill_resume_matches(target, opts, tmp_path / "run", ref, stop_after=20)
 
 
 def test_final_structure_rounds_keep_the_best_pass():

@@ -12,7 +12,7 @@ from cloudfit.fit.params import CloudState
 from cloudfit.fit.structure import detail_round
 from forward.metaballs import metaball_density
 
-from test_fit import quick, tiny_target
+from test_fit import assert_kill_resume_matches, quick, tiny_target
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -31,9 +31,10 @@ def _state(centres, radii, densities):
 def test_detail_children_sit_on_the_fitted_surface():
     """The children are the requested number, their radii detail_radius_ratio x the mean radius
     (jitter +-30 %), their densities detail_density_ratio x the mean (+-10 %), and their centres on
-    the parents' isosurface at 0.1 x the mean density: the parents' field there lies between the
-    field one child radius x 0.375 outside and 0.125 inside a lone ball's surface (a lone ball:
-    exact shell radii of the Wyvill kernel), and the same seed gives the same children."""
+    the parent's isosurface at 0.1 x the mean density: a lone ball's surface is a sphere of the
+    Wyvill kernel's exact iso radius, and every child's centre lies between 0.125 of its radius
+    inside and 0.375 outside it (plus the marching cubes' half voxel), inside the parent's support;
+    the same seed gives the same children, another seed others."""
     st = _state([[0.0, 0.0, 1.0]], [0.5], [2.0])
     opts = FitOptions(detail_balls=40, detail_radius_ratio=0.3, detail_density_ratio=0.5)
     log: list = []
@@ -93,12 +94,7 @@ def test_fit_with_detail_keeps_the_better_pass_and_resumes(tmp_path):
         torch.testing.assert_close(ref.state.centres, plain.state.centres, rtol=1e-9, atol=1e-12)
     else:
         assert ref.num_balls == plain.num_balls + 6
-    killed = fit(target, opts, outdir=tmp_path / "run", progress=False, stop_after=20)
-    assert len(killed.history) < len(ref.history)
-    resumed = fit(target, opts, outdir=tmp_path / "run", resume=True, progress=False)
-    assert resumed.iterations == ref.iterations and resumed.num_balls == ref.num_balls
-    for k in ("centres", "radii", "densities", "g", "albedo"):
-        np.testing.assert_allclose(getattr(resumed.state, k).numpy(), getattr(ref.state, k).numpy(), rtol=1e-7, atol=1e-9)
+    assert_kill_resume_matches(target, opts, tmp_path / "run", ref, stop_after=20)  # inside the detail pass
 
 
 def test_detail_children_only_where_a_view_sees_them():
@@ -112,12 +108,11 @@ def test_detail_children_only_where_a_view_sees_them():
     assert log[-1]["grown"] == 40 and log[-1]["not_seen_by_the_loss"] > 0
 
     from cloudfit.fit.setup import build_model
-    from cloudfit.fit.structure import seen_by_loss
+    from cloudfit.fit.structure import _camera_float64, seen_by_loss
 
     target = tiny_target(3, n=6, size=32, res=24)
     model, _, _ = build_model(target, quick())
-    cam = model.camera_for(target.width, target.height)
-    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    cam = _camera_float64(model, target.width, target.height)
     fwd = cam.basis()[2]
     look, behind = cam.look_at, cam.position - fwd
     assert seen_by_loss([(model, target)])(torch.stack([look, behind])).tolist() == [True, False]

@@ -11,7 +11,26 @@ from cloudfit.fit.options import FitOptions
 from cloudfit.fit.setup import level_resolution
 from cloudfit.fit.targets import Target
 
-__all__ = ["structure_round", "detail_round", "seen_by_loss"]
+__all__ = ["structure_round", "detail_round", "seen_by_loss", "prune_unseen"]
+
+
+def _image_loss(objective_factory, state) -> float:
+    """The image part of the loss at ``state`` (all views) of the objective ``objective_factory`` builds."""
+    obj = objective_factory(state)
+    return obj.image_only_loss(obj.params.pack(state))
+
+
+def _without(state, drop):
+    """``state`` without the balls whose indices are in ``drop``."""
+    gone = set(drop)
+    keep = [i for i in range(state.num_balls) if i not in gone]
+    return state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+
+
+def _camera_float64(model, width: int, height: int):
+    """The model's camera for a (width, height) image with its vectors in float64."""
+    cam = model.camera_for(width, height)
+    return type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
 
 
 def structure_round(state, model, data, objective_factory, options: FitOptions, target: Target, log: list,
@@ -27,26 +46,18 @@ def structure_round(state, model, data, objective_factory, options: FitOptions, 
     balls grow on the worst-fitted view's pixels first (largest loss), then on the next
     view's, until ``grow_max``."""
 
-    def loss_of(s):
-        obj = objective_factory(s)
-        return obj.image_only_loss(obj.params.pack(s))
-
     if base_loss is None:  # the caller may know it: the image loss of ``state`` (all views)
-        base_loss = loss_of(state)
+        base_loss = _image_loss(objective_factory, state)
     B = state.num_balls
     if options.prune and B > 1:
-        incs = []
-        for b in range(B):
-            keep = [i for i in range(B) if i != b]
-            s = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
-            incs.append((loss_of(s) - base_loss) / max(base_loss, 1e-30))
+        incs = [(_image_loss(objective_factory, _without(state, [b])) - base_loss) / max(base_loss, 1e-30)
+                for b in range(B)]
         ranked = np.argsort(incs)
         log.append(dict(stage=stage, action="prune-test", balls=B,
                         smallest_increases=[round(float(incs[int(b)]), 6) for b in ranked[:6]]))
         drop = [int(b) for b in ranked[: max(1, B // 4)] if incs[int(b)] < options.prune_tol][: B - 1]
         if drop:
-            keep = [i for i in range(B) if i not in drop]
-            state = state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+            state = _without(state, drop)
             log.append(dict(stage=stage, action="prune", balls=sorted(drop), loss_increase=[float(incs[b]) for b in sorted(drop)],
                             criterion=f"relative loss increase < {options.prune_tol}", now=state.num_balls))
     budget = options.grow_max
@@ -105,8 +116,7 @@ def _grow_on_view(state, model, data, target, n_new: int, options: FitOptions, d
     discs = pack_discs(under, n_new, 1.0, options.grow_min_px)
     if not discs:
         return state, discs
-    cam = model.camera_for(data.width, data.height)
-    cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width, cam.height)
+    cam = _camera_float64(model, data.width, data.height)
     fwd = cam.basis()[2]
     depths = ((state.centres - cam.position) @ fwd) if state.num_balls else torch.tensor([5.0])
     depth = float(depths.median())
@@ -181,9 +191,7 @@ def seen_by_loss(views):
     def allowed(points: torch.Tensor) -> np.ndarray:
         ok = np.zeros(points.shape[0], dtype=bool)
         for model, target in views:
-            cam = model.camera_for(target.width, target.height)
-            cam = type(cam)(*(x.double() for x in (cam.position, cam.look_at, cam.up)), cam.fov_y_deg, cam.width,
-                            cam.height)
+            cam = _camera_float64(model, target.width, target.height)
             fwd = cam.basis()[2]
             front = (((points - cam.position) * fwd).sum(-1) > 0).numpy()
             px = cam.project(points).numpy()
@@ -202,7 +210,8 @@ def prune_unseen(state, objective_factory, allowed, options: FitOptions, log: li
     (``allowed``, from ``seen_by_loss``) where removing one raises the image loss by less than
     ``prune_tol`` (each tested alone against the full cloud; never the last ball). A ball that drifted
     into a photo's ignored ground during the last stage is unconstrained there, costs nothing, and
-    would be drawn in the fitted image; the prune tests between stages cannot catch it."""
+    would be drawn in the fitted image; the prune tests between stages cannot catch it. (The two
+    balls in Cu-N017's ground strip reach weighted pixels and are kept: docs/fitting.md, Photos.)"""
     B = state.num_balls
     if B <= 1:
         return state
@@ -210,21 +219,10 @@ def prune_unseen(state, objective_factory, allowed, options: FitOptions, log: li
     if unseen.size == 0:
         return state
 
-    def loss_of(s):
-        obj = objective_factory(s)
-        return obj.image_only_loss(obj.params.pack(s))
-
-    base = loss_of(state)
-    incs = {}
-    for b in unseen.tolist():
-        keep = [i for i in range(B) if i != b]
-        incs[b] = (loss_of(state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])) - base) / max(
-            base, 1e-30)
+    base = _image_loss(objective_factory, state)
+    incs = {b: (_image_loss(objective_factory, _without(state, [b])) - base) / max(base, 1e-30) for b in unseen.tolist()}
     drop = sorted(b for b, inc in incs.items() if inc < options.prune_tol)[: B - 1]
     log.append(dict(stage=stage, action="prune unseen", tested=sorted(incs), balls=drop,
                     loss_increase=[float(incs[b]) for b in drop], now=B - len(drop),
                     criterion=f"centre seen by no view's weighted pixels and relative loss increase < {options.prune_tol}"))
-    if not drop:
-        return state
-    keep = [i for i in range(B) if i not in drop]
-    return state.with_balls(state.centres[keep], state.radii[keep], state.densities[keep])
+    return _without(state, drop) if drop else state
