@@ -29,9 +29,10 @@ from cloudfit.fit import FitOptions, fit, load_target  # noqa: E402
 from cloudfit.fit.report import side_by_side  # noqa: E402
 
 DEFAULT_PHOTOS = ROOT.parent / "shared" / "photos"
-FIELDS = ["photo", "size", "cloud_fraction", "status", "balls", "cloud_rel_rmse", "image_rel_rmse", "ssim", "cloud_ssim",
+FIELDS = ["photo", "size", "cloud_fraction", "status", "balls", "cloud_rel_rmse", "metaball_cloud_rel_rmse", "image_rel_rmse",
+          "ssim", "cloud_ssim",
           "g", "g_sigma", "albedo", "optical_thickness", "optical_thickness_sigma", "exposure_stops", "sun_elevation_deg",
-          "sun_azimuth_deg", "time_s", "passes", "message"]
+          "sun_azimuth_deg", "time_s", "passes", "texture", "message"]
 
 
 def pass_summary(info: dict) -> str:
@@ -47,6 +48,14 @@ def pass_summary(info: dict) -> str:
         out.append(f"{'+d ' if after is not None and i == after + 1 else ''}{p['balls']}:"
                    f"{'-' if r is None else f'{r:.4f}'}{'*' if i == best else ''}")
     return " ".join(out)
+
+
+def texture_summary(info: dict) -> str:
+    """The voxel texture round (texture_iters): 'iterations it, stopped by, seconds'; empty without it."""
+    t = info.get("texture")
+    if not t:
+        return ""
+    return f"{t['iterations']} it ({t['stopped_by']}) {t['time_s']:.0f} s"
 
 
 def main(argv=None) -> int:
@@ -83,7 +92,8 @@ def main(argv=None) -> int:
                    exposure_stops=float(s.exposure_stops) if s is not None else None,
                    sun_elevation_deg=float(s.sun_elevation_deg) if s is not None else None,
                    sun_azimuth_deg=float(s.sun_azimuth_deg) if s is not None else None, time_s=dt,
-                   passes=pass_summary(res.info), message=res.message)
+                   passes=pass_summary(res.info), texture=texture_summary(res.info), message=res.message,
+                   metaball_cloud_rel_rmse=m.get("metaball", {}).get("cloud_rel_rmse", m.get("cloud_rel_rmse")))
         rows.append(row)
         if res.fit_image is not None:
             side_by_side(Path(args.img_dir) / f"fit_photo_{p.stem}.png", target.image, res.fit_image, target.weight)

@@ -28,6 +28,7 @@ from cloudfit.fit.setup import (
 )
 from cloudfit.fit.structure import detail_round, prune_unseen, seen_by_loss, structure_round
 from cloudfit.fit.targets import Target
+from cloudfit.fit.texture import texture_round
 from cloudfit.fit.uncertainty import uncertainties
 from forward.budget import MemoryBudgetError
 
@@ -95,6 +96,31 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
 
     with warm_starts():
         return _fit(target, options, outdir, resume, progress, stop_after, write_outputs)
+
+
+def texture_stage(state, final_obj, targets, models, options, metrics, view_metrics, info, outdir, fp, resume):
+    """The voxel texture round (``cloudfit.fit.texture``) after the fit: its images become the fit's
+    images and metrics; the metaball model's metrics move to ``metrics["metaball"]``, the round's log to
+    ``info["texture"]``. Returns (fit image, fit alpha, view images, density grid) of the textured cloud."""
+    from cloudfit.fit.losses import relative_rmse, ssim_value
+    from cloudfit.fit.views import objective_views
+
+    views = [(m, o.data, o.loss_fn) for m, o in zip(models, objective_views(final_obj), strict=True)]
+    tex = texture_round(views, state, options, outdir=outdir, fingerprint=fp, resume=resume)
+    metrics["metaball"] = {k: metrics[k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")}
+    for vt, m, (vi, _) in zip(targets, view_metrics, tex.images, strict=True):
+        valid = vt.weight > 0
+        m.update(image_rel_rmse=relative_rmse(vi, vt.image, valid), cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
+                 ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud))
+    metrics.update({k: view_metrics[0][k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")})
+    if len(targets) > 1:
+        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
+                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
+                       ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics, strict=True)]
+    info["texture"] = dict(tex.info, metaball_cloud_rel_rmse=metrics["metaball"]["cloud_rel_rmse"],
+                           cloud_rel_rmse=metrics["cloud_rel_rmse"])
+    return tex.images[0][0], tex.images[0][1], tex.images, tex.density
 
 
 def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path | None, resume: bool, progress: bool,
@@ -667,6 +693,10 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
         finally:
             set_settings(final_settings)
+    n_texture, texture_density = options.texture_iters_for(target.kind), None
+    if n_texture > 0 and status.ok and state is not None and state.num_balls > 0:
+        fit_img, fit_alpha, view_images, texture_density = texture_stage(state, final_obj, targets, models, options.replace(
+            texture_iters=n_texture), metrics, view_metrics, info, outdir, fp, resume)
     if target.truth is not None:
         metrics["g_error"] = float(state.g) - target.truth["g"]
         metrics["albedo_error"] = float(state.albedo) - target.truth["albedo"]
@@ -677,7 +707,8 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     res = FitResult(status, message, solver_names, loss=final_loss, time_s=elapsed(), iterations=len(history),
                     evaluations=total_evals, state=state, params=final_params, history=history,
                     structure=structure, uncertainty=unc, metrics=metrics, solver_message=solver_message,
-                    fit_image=fit_img, fit_alpha=fit_alpha, info=info, view_images=view_images)
+                    fit_image=fit_img, fit_alpha=fit_alpha, info=info, view_images=view_images,
+                    texture_density=texture_density)
     if outdir is not None and write_outputs:
         from cloudfit.fit.report import write_report
 

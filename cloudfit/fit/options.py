@@ -32,6 +32,8 @@ RENDER_MAX_BALLS = 24
 PHOTO_MAX_BALLS = 48
 #: ``detail_balls`` default for photos (renders: 0): the fractal-detail round's children
 PHOTO_DETAIL_BALLS = 48
+#: ``texture_iters`` default for photos (renders: 0): the voxel texture round's Adam iterations
+PHOTO_TEXTURE_ITERS = 40
 
 Weight = Annotated[float, Field(ge=0.0)]
 Count = Annotated[int, Field(ge=0)]
@@ -161,6 +163,18 @@ class FitOptions(Schema):
     detail_radius_ratio: float = key(0.35, "detail_balls: child radius / the fitted balls' mean radius", gt=0.0, le=1.0)
     detail_density_ratio: float = key(0.5, "detail_balls: child centre density / the fitted balls' mean density", gt=0.0,
                                       le=2.0)
+    texture_iters: int | None = key(None, (
+        "after the fit (and its uncertainties), free one density per voxel of the fitted cloud's grid and fit the images' "
+        "fine texture with this many Adam iterations (cloudfit.fit.texture; the reported parameters stay the metaball fit's, "
+        "the image, the metrics and fitted_density.npz are the textured cloud's; 0 = off; default: 40 for photos, 0 for "
+        "renders)"), ge=0, le=10000)
+    texture_time_limit_s: float = key(300.0, (
+        "the texture round stops when one more iteration would pass this many seconds of it (its own budget, beside "
+        "time_limit_s; 0 = no limit)"), unit="s", ge=0.0)
+    texture_lr: float = key(0.1, "texture round: Adam step in the voxels' softplus-inverse density", gt=0.0, le=10.0)
+    texture_smooth: float = key(1e-3, (
+        "texture round: weight of the smoothness prior (mean squared neighbour difference of the voxels' softplus-inverse "
+        "density) beside the image loss"), ge=0.0)
     reg_weight: float = key(1e-9, "ridge weight on the unconstrained vector's change", ge=0.0)
     checkpoint_every: int = key(10, "checkpoint every this many iterations (0 = only at stage ends)", ge=0)
     time_limit_s: float = key(900.0, "stop (status 'time limit') after this many seconds (default 15 min; 0 = no limit)",
@@ -336,6 +350,12 @@ class FitOptions(Schema):
         if self.detail_balls is not None:
             return int(self.detail_balls)
         return PHOTO_DETAIL_BALLS if kind == "photo" else 0
+
+    def texture_iters_for(self, kind: str) -> int:
+        """``texture_iters``, or its default for a target of this kind ("photo" or "render")."""
+        if self.texture_iters is not None:
+            return int(self.texture_iters)
+        return PHOTO_TEXTURE_ITERS if kind == "photo" else 0
 
     def max_balls_for(self, kind: str) -> int:
         """``max_balls``, or its default for a target of this kind ("photo" or "render")."""

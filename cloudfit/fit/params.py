@@ -340,10 +340,25 @@ class SceneModel:
             bg = constant_sky_radiance(sky, d) if isinstance(sky, ConstantSky) else sky.radiance(d)
             img = self._background(level, height, width, bg)
             return img, torch.zeros(height, width, dtype=self.dtype), None
-        spec = grid_spec_for_metaballs(s.centres, s.radii, res, self.margin_voxels)
-        grid = DensityGrid(voxelize_metaballs(s.centres, s.radii, s.densities, spec), spec)
+        grid = self.density_grid(s, res)
         o, d = camera.generate_rays()
         hull = ray_metaball_hull(o.reshape(-1, 3), d.reshape(-1, 3), s.centres, s.radii)
+        return self.render_grid(s, grid, width, height, level, hull)
+
+    def density_grid(self, state: CloudState, resolution: int | None = None) -> DensityGrid:
+        """The state's metaballs voxelised as the model renders them (``resolution`` voxels along the
+        longest axis, default the model's; ``margin_voxels`` empty ones around), differentiable."""
+        s = state.to(self.dtype)
+        spec = grid_spec_for_metaballs(s.centres, s.radii, resolution or self.resolution, self.margin_voxels)
+        return DensityGrid(voxelize_metaballs(s.centres, s.radii, s.densities, spec), spec)
+
+    def render_grid(self, state: CloudState, grid: DensityGrid, width: int, height: int, level: int = 0, hull=None):
+        """(image (H, W, 3), alpha (H, W), RenderResult) of a density grid (dimensionless; extinction =
+        the state's extinction_scale x it) lit and exposed as the state says; ``hull``: per-ray
+        (t_near, t_far) bounds of the density, or None to march the grid's box. Differentiable in the
+        grid's values and the state."""
+        s = state.to(self.dtype)
+        camera = self.camera_for(width, height)
         medium = Medium(s.extinction_scale, s.albedo, s.g, self.phase_model,
                         torch.as_tensor(self.rayleigh_fraction, dtype=self.dtype))
         out = render(grid, medium, self.sun_for(s), self.sky_for(s), camera, self.settings, hull)

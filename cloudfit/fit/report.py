@@ -3,6 +3,8 @@
 * ``fitted_scene.toml``: a scene usable by ``cloudfit render`` (balls inline; exposure and white
   balance folded into the sun irradiance, and into the sky radiance where the scene's sky is in
   the fitted image's units);
+* ``fitted_density.npz`` and ``fitted_scene_texture.toml`` where the voxel texture round ran
+  (``cloudfit.fit.texture``): its density grid and a scene rendering it (``fit.exr`` is its image);
 * ``fit.exr`` (linear RGB + alpha) and ``fit.png`` (sRGB, same exposure as the target preview);
 * ``side_by_side.png``: target | fit | |fit - target| x 4 (and, for targets with ignored pixels,
   the loss weight);
@@ -197,6 +199,19 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
             Path(tmp).write_text("# written by cloudfit fit: the fitted cloud (render it with `cloudfit render`)\n"
                                  + tomli_w.dumps(scene))
         paths["scene"] = out / "fitted_scene.toml"
+        if result.texture_density is not None:  # the voxel texture round's cloud: its grid and a scene for it
+            from cloudfit.gridio import save_density_grid
+
+            tex = result.texture_density
+            save_density_grid(out / "fitted_density.npz", tex.values.detach().double().cpu().numpy(), tex.spec.lower,
+                              tex.spec.upper)
+            scene_t = dict(scene, density={"grid_file": "fitted_density.npz"})
+            parse_scene(scene_t, file="fitted_scene_texture.toml", base_dir=out)
+            with atomic_path(out / "fitted_scene_texture.toml") as tmp:
+                Path(tmp).write_text("# written by cloudfit fit: the fitted cloud after the voxel texture round (fit.exr is "
+                                     "its image; fitted_scene.toml holds the metaballs it started from)\n"
+                                     + tomli_w.dumps(scene_t))
+            paths.update(density=out / "fitted_density.npz", scene_texture=out / "fitted_scene_texture.toml")
         write_exr(out / "fit.exr", result.fit_image, result.fit_alpha)
         exp = auto_exposure(target.image)
         write_png_preview(out / "fit.png", result.fit_image, exp)
@@ -223,7 +238,8 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
 
 
 # every file name write_report may write: those this call did not write belong to an earlier fit
-OUTPUT_PATTERNS = ("fitted_scene.toml", "fit.exr", "fit.png", "target.png", "side_by_side.png", "convergence.png",
+OUTPUT_PATTERNS = ("fitted_scene.toml", "fitted_scene_texture.toml", "fitted_density.npz",
+                   "fit.exr", "fit.png", "target.png", "side_by_side.png", "convergence.png",
                    "report.json", "fit_view*.exr", "side_by_side_view*.png")
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,7 +46,9 @@ class FitResult:
     ``status`` is a ``FitStatus``; ``message`` adds where/why (iteration, solver text). ``state`` is
     the fitted ``CloudState``; ``history`` rows are dicts (iteration, time_s, loss, stage, level,
     balls); ``structure`` lists the grow/prune decisions; ``uncertainty`` maps each free parameter
-    to its value and 1-sigma from the Gauss-Newton Hessian J^T J at the optimum."""
+    to its value and 1-sigma from the Gauss-Newton Hessian J^T J at the optimum. ``texture_density``:
+    the voxel texture round's ``DensityGrid`` where it ran (``fit_image`` and the metrics are then its;
+    ``metrics["metaball"]`` holds the metaball model's)."""
 
     status: FitStatus
     message: str
@@ -66,6 +68,8 @@ class FitResult:
     fit_alpha: np.ndarray | None = None
     info: dict = field(default_factory=dict)
     view_images: list = field(default_factory=list)  # [(image (H, W, 3), alpha (H, W))] per view (view 0 = fit_image)
+    # the voxel texture round's density grid (cloudfit.fit.texture), when it ran: fit_image is its image
+    texture_density: Any = None
 
     @property
     def success(self) -> bool:

@@ -1,0 +1,155 @@
+"""The voxel texture round: a photo's fine detail drawn into the fitted cloud's density, voxel by voxel.
+
+A metaball fit draws a cloud no finer than its balls and its grid: on the shared cumulus photos the
+fits are about as sharp as the photo blurred by 2-3 px, and most of their remaining cloud RMSE is
+texture finer than 3 px (``experiments/photo_texture_floor.py``, docs/fitting.md "Photos"). After the
+fit (and its uncertainties, which stay the metaball model's), this round frees one density per voxel
+of the grid the fit renders (the model's resolution and margin) and fits the same image loss:
+
+    rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, floor))
+    L(x) = sum_views loss_view(image(rho)) + texture_smooth x mean_{neighbour pairs} (x_i - x_j)^2
+
+with Adam (step ``texture_lr`` in x), ``texture_iters`` iterations or ``texture_time_limit_s``; the
+iterate with the lowest image loss is the result. Optics, sun, sky, exposure and white balance stay
+the fit's. Rays march the whole grid box (not the balls' hull), so the texture may also reach into
+the margin voxels around the balls.
+
+What it is not: from one view, density along a pixel's ray is not determined (the texture goes
+where the gradient puts it, mostly the first optical depths seen), so ``fitted_density.npz`` is an
+image-matching refinement, not a 3-D retrieval; the reported g, albedo, optical thickness and their
+sigmas are the metaball fit's. Checkpointed every ``checkpoint_every`` iterations into
+``texture_checkpoint.pt`` beside the fit's own checkpoint; a resumed round continues bit-identically.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from cloudfit.fit.params import softplus_inv
+from cloudfit.fit.voxels import smoothness
+from forward.grid import DensityGrid
+
+TEXTURE_CHECKPOINT = "texture_checkpoint.pt"
+#: starting density of voxels the metaballs leave (near) empty: softplus^-1 of it is the start of x
+FLOOR_DENSITY = 1e-3
+
+
+@dataclass
+class TextureResult:
+    """What ``texture_round`` returns.
+
+    density: the textured grid (dimensionless, detached). images: per view, (image (H, W, 3),
+    alpha (H, W)) numpy float64 of it. history: per iteration, dict(iteration, image_loss, loss,
+    time_s). info: settings, counts, the image loss before and after, why it stopped.
+    """
+
+    density: DensityGrid
+    images: list
+    history: list
+    info: dict = field(default_factory=dict)
+
+
+def texture_round(views: list, state, options, *, outdir: str | Path | None = None, fingerprint: str = "",
+                  resume: bool = False, stop_after: int | None = None) -> TextureResult:
+    """Fit one density per voxel to the views' images, starting from the state's metaballs.
+
+    Args:
+        views: [(SceneModel, LevelData at full size, LossFunction)] of the fit (view 0 first); the
+            grid is view 0's model's (``SceneModel.density_grid``).
+        state: the fitted ``CloudState`` (optics, sun, exposure as fitted; its balls are the start).
+        options: ``FitOptions`` (texture_iters for the kind of view 0's target is the caller's choice:
+            ``texture_iters`` here is taken as given, None meaning 0).
+        outdir, fingerprint, resume: the checkpoint's folder, the fit's fingerprint (a checkpoint of
+            another fit is ignored), and whether to continue from it.
+        stop_after: tests: return after this many iterations, as a kill would (the checkpoint stays).
+    """
+    from cloudfit.fit.checkpoint import load_checkpoint, save_checkpoint
+
+    model0 = views[0][0]
+    dtype = model0.dtype
+    iters = int(options.texture_iters or 0)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        grid0 = model0.density_grid(state)
+    spec = grid0.spec
+    x = softplus_inv(grid0.values.detach().double().clamp_min(FLOOR_DENSITY)).to(dtype).requires_grad_(True)
+    opt = torch.optim.Adam([x], lr=float(options.texture_lr))
+    history: list = []
+    best: dict = dict(image_loss=math.inf, x=x.detach().clone(), iteration=0)
+    start = 0
+    ckpt = Path(outdir) / TEXTURE_CHECKPOINT if outdir is not None else None
+    elapsed_before = 0.0
+    if resume and ckpt is not None and ckpt.is_file():
+        ck = load_checkpoint(ckpt)
+        if ck.get("fingerprint") == fingerprint and tuple(ck["x"].shape) == tuple(x.shape):
+            with torch.no_grad():
+                x.copy_(ck["x"])
+            opt.load_state_dict(ck["adam"])
+            history, start = list(ck["history"]), int(ck["iteration"])
+            best = dict(image_loss=float(ck["best_image_loss"]), x=ck["best_x"], iteration=int(ck["best_iteration"]))
+            elapsed_before = float(ck["elapsed_s"])
+
+    def elapsed() -> float:
+        return elapsed_before + time.perf_counter() - t0
+
+    def image_loss(xx: torch.Tensor) -> torch.Tensor:
+        grid = DensityGrid(F.softplus(xx), spec)
+        total = xx.new_zeros(())
+        for model, data, loss_fn in views:
+            img, _, _ = model.render_grid(state, grid, data.width, data.height, data.level, None)
+            total = total + loss_fn.total(img).to(xx.dtype)
+        return total
+
+    limit = float(options.texture_time_limit_s)
+    stopped = "texture_iters"
+    last_dt = 0.0
+    for it in range(start, iters):
+        if limit > 0 and elapsed() + last_dt > limit:
+            stopped = "texture_time_limit_s"
+            break
+        t_it = time.perf_counter()
+        opt.zero_grad()
+        li = image_loss(x)
+        loss = li + float(options.texture_smooth) * smoothness(x)
+        if not torch.isfinite(loss):
+            stopped = "non-finite loss"
+            break
+        loss.backward()
+        value = float(li.detach())
+        if value < best["image_loss"]:  # the iterate this loss belongs to, before the step
+            best = dict(image_loss=value, x=x.detach().clone(), iteration=it)
+        opt.step()
+        last_dt = time.perf_counter() - t_it
+        history.append(dict(iteration=it + 1, image_loss=value, loss=float(loss.detach()), time_s=elapsed()))
+        done = it + 1
+        if ckpt is not None and options.checkpoint_every and done % options.checkpoint_every == 0 and done < iters:
+            save_checkpoint(ckpt, dict(fingerprint=fingerprint, x=x.detach().clone(), adam=opt.state_dict(),
+                                       history=history, iteration=done, best_image_loss=best["image_loss"],
+                                       best_x=best["x"], best_iteration=best["iteration"], elapsed_s=elapsed()))
+            if stop_after is not None and done >= stop_after:
+                return TextureResult(DensityGrid(F.softplus(x.detach()), spec), [], history, dict(killed=True))
+    # the last step's iterate has not been evaluated yet: once more, without a gradient
+    with torch.no_grad():
+        if history:
+            value = float(image_loss(x))
+            if value < best["image_loss"]:
+                best = dict(image_loss=value, x=x.detach().clone(), iteration=len(history))
+        density = DensityGrid(F.softplus(best["x"]), spec)
+        images = []
+        for model, data, _ in views:
+            img, alpha, _ = model.render_grid(state, density, data.width, data.height, data.level, None)
+            images.append((img.double().numpy(), alpha.double().numpy()))
+    info = dict(iterations=len(history), best_iteration=int(best["iteration"]), stopped_by=stopped,
+                image_loss_start=history[0]["image_loss"] if history else None,
+                image_loss=best["image_loss"] if history else None, lr=float(options.texture_lr),
+                smooth=float(options.texture_smooth), shape=list(spec.shape), voxels=spec.num_voxels,
+                time_s=elapsed())
+    if ckpt is not None and ckpt.is_file():
+        ckpt.unlink()
+    return TextureResult(density, images, history, info)

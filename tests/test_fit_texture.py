@@ -1,0 +1,130 @@
+"""The voxel texture round after a fit (``FitOptions.texture_iters``, ``cloudfit.fit.texture``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cloudfit.fit import FitOptions, fit, load_target
+from cloudfit.fit.losses import LossFunction, build_levels
+from cloudfit.fit.setup import build_model
+from cloudfit.fit.texture import TEXTURE_CHECKPOINT, texture_round
+
+from test_fit import quick, tiny_target
+
+PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "photos"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def _views(target, options, dtype="float32"):
+    opts = options.replace(dtype=dtype)
+    model, _, _ = build_model(target, opts)
+    data = build_levels(target.image, target.weight, target.cloud, 1, model.dtype)[0]
+    return [(model, data, LossFunction({"l2": 1.0}, data))]
+
+
+def test_defaults_by_target_kind():
+    assert FitOptions().texture_iters_for("photo") == 40
+    assert FitOptions().texture_iters_for("render") == 0
+    assert FitOptions(texture_iters=3).texture_iters_for("render") == 3
+
+
+def test_texture_round_lowers_the_loss_and_its_scene_renders_the_fit_image(tmp_path):
+    """A one-ball fit of a three-ball cloud leaves texture to fit: the round lowers the image loss
+    and the cloud RMSE below the metaball model's (kept in metrics["metaball"]); its grid and scene
+    are written, and rendering that scene gives fit.exr exactly; a rerun without the round into the
+    same folder removes them."""
+    from cloudfit.imageio import read_exr
+    from cloudfit.scene import build_scene, load_scene
+    from forward.render import render
+
+    target = tiny_target(2, n=3, size=24, res=16)
+    res = fit(target, quick(max_balls=1, iters=[6, 6], texture_iters=8), outdir=tmp_path, progress=False)
+    tex = res.info["texture"]
+    assert tex["iterations"] == 8 and tex["stopped_by"] == "texture_iters"
+    assert tex["image_loss"] < 0.8 * tex["image_loss_start"]
+    assert res.metrics["cloud_rel_rmse"] < 0.8 * res.metrics["metaball"]["cloud_rel_rmse"]
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["info"]["texture"]["iterations"] == 8 and "metaball" in rep["metrics"]
+    cfg = load_scene(tmp_path / "fitted_scene_texture.toml")
+    assert cfg.density.grid_file is not None
+    st = build_scene(cfg, device="cpu", dtype=torch.float32)
+    out = render(st.density, st.medium, st.sun, st.sky, st.camera, st.settings, st.ray_hull())
+    fit_img = read_exr(tmp_path / "fit.exr")["RGB"]
+    np.testing.assert_allclose(out.radiance.numpy(), fit_img, rtol=1e-5, atol=1e-7)
+    assert not (tmp_path / TEXTURE_CHECKPOINT).exists()
+    fit(target, quick(max_balls=1, iters=[6, 6], texture_iters=0), outdir=tmp_path, progress=False)
+    assert not (tmp_path / "fitted_density.npz").exists() and not (tmp_path / "fitted_scene_texture.toml").exists()
+
+
+def test_texture_round_is_killed_and_resumed_bit_identically(tmp_path):
+    target = tiny_target(2, n=3, size=24, res=16)
+    opts = quick(max_balls=1, iters=[6, 6], texture_iters=7, checkpoint_every=2)
+    state = fit(target, opts, progress=False).state  # texture_iters is not used by a render fit's caller here
+    views = _views(target, opts)
+    ref = texture_round(views, state, opts)
+    killed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=4)
+    assert killed.info.get("killed") and (tmp_path / TEXTURE_CHECKPOINT).is_file()
+    # another fit's checkpoint is not taken up
+    other = texture_round(views, state, opts.replace(texture_iters=1), outdir=tmp_path, fingerprint="xyz", resume=True)
+    assert other.info["iterations"] == 1
+    killed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=4)
+    resumed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", resume=True)
+    assert resumed.info["iterations"] == ref.info["iterations"] == 7
+    assert torch.equal(resumed.density.values, ref.density.values)
+    assert [h["image_loss"] for h in resumed.history] == [h["image_loss"] for h in ref.history]
+    assert not (tmp_path / TEXTURE_CHECKPOINT).exists()
+
+
+def test_texture_round_stops_at_its_time_limit():
+    target = tiny_target(2, n=3, size=24, res=16)
+    opts = quick(max_balls=1, iters=[4, 4], texture_iters=1000, texture_time_limit_s=1.0)
+    state = fit(target, opts.replace(texture_iters=0), progress=False).state
+    out = texture_round(_views(target, opts), state, opts)
+    assert out.info["stopped_by"] == "texture_time_limit_s" and 0 < out.info["iterations"] < 1000
+
+
+@pytest.mark.skipif(not (PHOTOS / "ccsn_Cu-N091.jpg").is_file(), reason="shared photos not present")
+def test_photo_texture_gradient_matches_finite_differences():
+    """The loss of a photo's textured cloud (the photo's sky as background, exposure on the sun's
+    light only) is differentiable in every voxel: autograd's directional derivative equals a central
+    difference, float64, full model (discrete ordinates with sky light)."""
+    import torch.nn.functional as F
+
+    from cloudfit.fit.params import softplus_inv
+    from cloudfit.fit.setup import initial_state
+    from forward.grid import DensityGrid
+
+    target = load_target(PHOTOS / "ccsn_Cu-N091.jpg", max_size=16, kind="photo")
+    opts = FitOptions(max_balls=3, grid_resolution=10, dtype="float64")
+    model, base, _ = build_model(target, opts)
+    data = build_levels(target.image, target.weight, target.cloud, 1, model.dtype)[0]
+    loss_fn = LossFunction({"l2": 1.0}, data)
+    state, _, _ = initial_state(target, model, base, opts)
+    assert model.background == "image" and model.settings.multiple_scattering != "none"
+    # the ordinates' GMRES solves to ordinates_tol (1e-3 in fits): tightly here, so both derivatives are exact
+    model.settings = dataclasses.replace(model.settings, ordinates_tol=1e-12)
+    grid0 = model.density_grid(state)
+    x = softplus_inv(grid0.values.clamp_min(1e-3)).double().requires_grad_(True)
+
+    def loss(xx):
+        img, _, _ = model.render_grid(state, DensityGrid(F.softplus(xx), grid0.spec), data.width, data.height, 0, None)
+        return loss_fn.total(img)
+
+    (grad,) = torch.autograd.grad(loss(x), x)
+    v = torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    eps = 1e-4
+    with torch.no_grad():
+        fd = (loss(x + eps * v) - loss(x - eps * v)) / (2 * eps)
+    ad = (grad * v).sum()
+    assert float(ad.abs()) > 0
+    assert abs(float(ad - fd)) < 1e-5 * float(ad.abs()), (float(ad), float(fd))
