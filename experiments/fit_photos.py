@@ -5,7 +5,9 @@ balls, g, albedo, sun direction, exposure and white balance, the photo's own sky
 background; the EXR panorama (a clear sky, no cloud) is run too, to show the no-cloud status.
 Writes docs/img/fit_photo_<name>.png (target | fit | |difference| x 4 | loss weight, < 300 kB)
 and docs/data/fit_photos.csv (masked relative RMSE on the cloud pixels, SSIM over the image and
-over the cloud, g, albedo, exposure, balls, status, time).
+over the cloud, g, albedo, exposure, balls, status, time). Where the voxel texture round ran
+(``texture_iters``, on by default for photos) the image and metrics are the textured cloud's;
+``metaball_cloud_rel_rmse`` is the metaball model's before it, ``texture`` the round's summary.
 
     OMP_NUM_THREADS=1 python experiments/fit_photos.py [--photos DIR] [--set key=value ...]
 """

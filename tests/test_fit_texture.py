@@ -53,6 +53,7 @@ def test_texture_round_lowers_the_loss_and_its_scene_renders_the_fit_image(tmp_p
     assert tex["iterations"] == 8 and tex["stopped_by"] == "texture_iters"
     assert tex["image_loss"] < 0.8 * tex["image_loss_start"]
     assert res.metrics["cloud_rel_rmse"] < 0.8 * res.metrics["metaball"]["cloud_rel_rmse"]
+    assert "voxel texture round: 8 iterations" in res.summary()
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["info"]["texture"]["iterations"] == 8 and "metaball" in rep["metrics"]
     cfg = load_scene(tmp_path / "fitted_scene_texture.toml")

@@ -88,6 +88,11 @@ class FitResult:
         for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim"):
             if k in self.metrics:
                 lines.append(f"{k}: {self.metrics[k]:.4g}")
+        tex = self.info.get("texture")
+        if tex and "metaball" in self.metrics:  # the image above is the textured cloud's
+            lines.append(f"voxel texture round: {tex['iterations']} iterations ({tex['stopped_by']}, {tex['time_s']:.0f} s); "
+                         f"the metaballs alone: cloud_rel_rmse {self.metrics['metaball']['cloud_rel_rmse']:.4g} "
+                         f"(the parameters below are theirs)")
         for k in ("g", "albedo", "log10_one_minus_albedo", "optical_thickness", "extinction", "exposure",
                   "density_scale_log"):
             if k in self.uncertainty:
