@@ -6,13 +6,13 @@ texture finer than 3 px (``experiments/photo_texture_floor.py``, docs/fitting.md
 fit (and its uncertainties, which stay the metaball model's), this round frees one density per voxel
 of the grid the fit renders (the model's resolution and margin) and fits the same image loss:
 
-    rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, floor))
+    rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, 1e-3)) inside the balls' support, softplus^-1(1e-6) outside
     L(x) = sum_views loss_view(image(rho)) + texture_smooth x mean_{neighbour pairs} (x_i - x_j)^2
 
 with Adam (step ``texture_lr`` in x), ``texture_iters`` iterations or ``texture_time_limit_s``; the
 iterate with the lowest image loss is the result. Optics, sun, sky, exposure and white balance stay
-the fit's. Rays march the whole grid box (not the balls' hull), so the texture may also reach into
-the margin voxels around the balls.
+the fit's. Rays march the whole grid box (not the balls' hull); the voxels outside every ball's
+support start nearly empty (1e-6) and grow only slowly, so the texture stays where the balls are.
 
 What it is not: from one view, density along a pixel's ray is not determined (the texture goes
 where the gradient puts it, mostly the first optical depths seen), so ``fitted_density.npz`` is an
@@ -36,8 +36,14 @@ from cloudfit.fit.voxels import smoothness
 from forward.grid import DensityGrid
 
 TEXTURE_CHECKPOINT = "texture_checkpoint.pt"
-#: starting density of voxels the metaballs leave (near) empty: softplus^-1 of it is the start of x
+#: starting density of the voxels inside some ball's support whose metaball density is lower
 FLOOR_DENSITY = 1e-3
+#: starting density of the voxels outside every ball's support: a haze of optical depth below 1e-3
+#: across any fitted cloud's box (extinction <= 300 / km, box <= 3 km), where FLOOR_DENSITY gave the
+#: first photo run a visible haze over the sky (N017: alpha 0.9 % median on its sky pixels); Adam's
+#: steps are scale-free (about texture_lr in x, i.e. in log density, per step), so these voxels can
+#: grow where the image asks for cloud, but slowly: 40 steps take them to about 5e-5
+FLOOR_OUTSIDE = 1e-6
 
 
 @dataclass
@@ -78,7 +84,9 @@ def texture_round(views: list, state, options, *, outdir: str | Path | None = No
     with torch.no_grad():
         grid0 = model0.density_grid(state)
     spec = grid0.spec
-    x = softplus_inv(grid0.values.detach().double().clamp_min(FLOOR_DENSITY)).to(dtype).requires_grad_(True)
+    v0 = grid0.values.detach().double()
+    v0 = torch.where(v0 > 0, v0.clamp_min(FLOOR_DENSITY), torch.full_like(v0, FLOOR_OUTSIDE))
+    x = softplus_inv(v0).to(dtype).requires_grad_(True)
     opt = torch.optim.Adam([x], lr=float(options.texture_lr))
     history: list = []
     best: dict = dict(image_loss=math.inf, x=x.detach().clone(), iteration=0)
