@@ -98,14 +98,14 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         return _fit(target, options, outdir, resume, progress, stop_after, write_outputs)
 
 
-def texture_stage(state, final_obj, targets, models, options, metrics, view_metrics, info, outdir, fp, resume):
+def texture_stage(state, final_obj, targets, options, metrics, view_metrics, info, outdir, fp, resume):
     """The voxel texture round (``cloudfit.fit.texture``) after the fit: its images become the fit's
     images and metrics; the metaball model's metrics move to ``metrics["metaball"]``, the round's log to
     ``info["texture"]``. Returns (fit image, fit alpha, view images, density grid) of the textured cloud."""
     from cloudfit.fit.losses import relative_rmse, ssim_value
     from cloudfit.fit.views import objective_views
 
-    views = [(m, o.data, o.loss_fn) for m, o in zip(models, objective_views(final_obj), strict=True)]
+    views = [(o.model, o.data, o.loss_fn) for o in objective_views(final_obj)]  # the final evaluation's models
     tex = texture_round(views, state, options, outdir=outdir, fingerprint=fp, resume=resume)
     metrics["metaball"] = {k: metrics[k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")}
     for vt, m, (vi, _) in zip(targets, view_metrics, tex.images, strict=True):
@@ -695,8 +695,13 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             set_settings(final_settings)
     n_texture, texture_density = options.texture_iters_for(target.kind), None
     if n_texture > 0 and status.ok and state is not None and state.num_balls > 0:
-        fit_img, fit_alpha, view_images, texture_density = texture_stage(state, final_obj, targets, models, options.replace(
-            texture_iters=n_texture), metrics, view_metrics, info, outdir, fp, resume)
+        try:
+            fit_img, fit_alpha, view_images, texture_density = texture_stage(
+                state, final_obj, targets, options.replace(texture_iters=n_texture), metrics, view_metrics, info,
+                outdir, fp, resume)
+        except Exception as exc:  # report, never crash at the end of a fit: the metaball model's image stands
+            info["texture"] = dict(error=f"{type(exc).__name__}: {exc}",
+                                   note="the voxel texture round failed: the image and metrics are the metaball model's")
     if target.truth is not None:
         metrics["g_error"] = float(state.g) - target.truth["g"]
         metrics["albedo_error"] = float(state.albedo) - target.truth["albedo"]
