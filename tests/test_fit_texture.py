@@ -68,21 +68,43 @@ def test_texture_round_lowers_the_loss_and_its_scene_renders_the_fit_image(tmp_p
 
 
 def test_texture_round_is_killed_and_resumed_bit_identically(tmp_path):
+    """Killed after 4 of 7 iterations and resumed: the same densities and losses bit for bit, with
+    the full model (discrete ordinates, whose GMRES solves warm-start from the previous render inside
+    ``warm_starts()`` as in a fit: the round starts its solves cold at every checkpoint, and the
+    resumed one finds a cache that other solves have filled); the resumed round really ran 3."""
+    from forward.krylov import warm_starts
+
     target = tiny_target(2, n=3, size=24, res=16)
     opts = quick(max_balls=1, iters=[6, 6], texture_iters=7, checkpoint_every=2)
-    state = fit(target, opts, progress=False).state  # texture_iters is not used by a render fit's caller here
-    views = _views(target, opts)
-    ref = texture_round(views, state, opts)
-    killed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=4)
+    state = fit(target, opts.replace(texture_iters=0), progress=False).state
+    views = _views(target, opts.replace(model="full"))
+    assert views[0][0].settings.multiple_scattering == "discrete_ordinates"
+    with warm_starts():
+        ref = texture_round(views, state, opts)
+    with warm_starts():
+        killed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=4)
     assert killed.info.get("killed") and (tmp_path / TEXTURE_CHECKPOINT).is_file()
-    # another fit's checkpoint is not taken up
-    other = texture_round(views, state, opts.replace(texture_iters=1), outdir=tmp_path, fingerprint="xyz", resume=True)
-    assert other.info["iterations"] == 1
-    killed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=4)
-    resumed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", resume=True)
+    with warm_starts():
+        views[0][0].render(state, target.width, target.height)  # other solves fill the cache
+        resumed = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", resume=True)
+    assert resumed.info["resumed_from"] == 4 and ref.info["resumed_from"] == 0
     assert resumed.info["iterations"] == ref.info["iterations"] == 7
     assert torch.equal(resumed.density.values, ref.density.values)
     assert [h["image_loss"] for h in resumed.history] == [h["image_loss"] for h in ref.history]
+    assert not (tmp_path / TEXTURE_CHECKPOINT).exists()
+
+
+def test_texture_checkpoint_of_another_fit_or_unreadable_is_not_taken_up(tmp_path):
+    target = tiny_target(2, n=3, size=24, res=16)
+    opts = quick(max_balls=1, iters=[4, 4], texture_iters=5, checkpoint_every=2)
+    state = fit(target, opts.replace(texture_iters=0), progress=False).state
+    views = _views(target, opts)
+    texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", stop_after=2)
+    other = texture_round(views, state, opts, outdir=tmp_path, fingerprint="xyz", resume=True)
+    assert other.info["resumed_from"] == 0 and other.info["iterations"] == 5
+    (tmp_path / TEXTURE_CHECKPOINT).write_bytes(b"not a checkpoint")
+    fresh = texture_round(views, state, opts, outdir=tmp_path, fingerprint="abc", resume=True)
+    assert fresh.info["resumed_from"] == 0 and fresh.info["iterations"] == 5
     assert not (tmp_path / TEXTURE_CHECKPOINT).exists()
 
 

@@ -107,17 +107,23 @@ def texture_stage(state, final_obj, targets, options, metrics, view_metrics, inf
 
     views = [(o.model, o.data, o.loss_fn) for o in objective_views(final_obj)]  # the final evaluation's models
     tex = texture_round(views, state, options, outdir=outdir, fingerprint=fp, resume=resume)
-    metrics["metaball"] = {k: metrics[k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")}
-    for vt, m, (vi, _) in zip(targets, view_metrics, tex.images, strict=True):
+    keys = ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")
+    new_views = []  # every metric first, then applied at once: a failure leaves the metaball ones whole
+    for vt, (vi, _) in zip(targets, tex.images, strict=True):
         valid = vt.weight > 0
-        m.update(image_rel_rmse=relative_rmse(vi, vt.image, valid), cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
-                 ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud))
-    metrics.update({k: view_metrics[0][k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")})
+        new_views.append(dict(image_rel_rmse=relative_rmse(vi, vt.image, valid),
+                              cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
+                              ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
+    new = dict(new_views[0])
     if len(targets) > 1:
-        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
-                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
-                       ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
-        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics, strict=True)]
+        new.update(image_rel_rmse=max(m["image_rel_rmse"] for m in new_views),
+                   cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in new_views),
+                   ssim=min(m["ssim"] for m in new_views), cloud_ssim=min(m["cloud_ssim"] for m in new_views))
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, new_views, strict=True)]
+    metrics["metaball"] = {k: metrics[k] for k in keys}
+    metrics.update(new)
+    for m, n in zip(view_metrics, new_views, strict=True):
+        m.update(n)
     info["texture"] = dict(tex.info, metaball_cloud_rel_rmse=metrics["metaball"]["cloud_rel_rmse"],
                            cloud_rel_rmse=metrics["cloud_rel_rmse"])
     return tex.images[0][0], tex.images[0][1], tex.images, tex.density

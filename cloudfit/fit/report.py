@@ -203,10 +203,10 @@ def write_report(result, target, options, outdir, model, views=None) -> dict:
             from cloudfit.gridio import save_density_grid
 
             tex = result.texture_density
+            scene_t = dict(scene, density={"grid_file": "fitted_density.npz"})
+            parse_scene(scene_t, file="fitted_scene_texture.toml", base_dir=out)  # validate before writing either
             save_density_grid(out / "fitted_density.npz", tex.values.detach().double().cpu().numpy(), tex.spec.lower,
                               tex.spec.upper)
-            scene_t = dict(scene, density={"grid_file": "fitted_density.npz"})
-            parse_scene(scene_t, file="fitted_scene_texture.toml", base_dir=out)
             with atomic_path(out / "fitted_scene_texture.toml") as tmp:
                 Path(tmp).write_text("# written by cloudfit fit: the fitted cloud after the voxel texture round (fit.exr is "
                                      "its image; fitted_scene.toml holds the metaballs it started from)\n"

@@ -75,8 +75,13 @@ def texture_round(views: list, state, options, *, outdir: str | Path | None = No
             another fit is ignored), and whether to continue from it.
         stop_after: tests: return after this many iterations, as a kill would (the checkpoint stays).
     """
+    from cloudfit.errors import CloudfitInputError
     from cloudfit.fit.checkpoint import load_checkpoint, save_checkpoint
+    from forward.krylov import clear_warm_starts
 
+    # the solves inside the model warm-start from the previous render (forward.krylov.warm_starts):
+    # start cold here and after every checkpoint, so a resumed round repeats this one exactly
+    clear_warm_starts()
     model0 = views[0][0]
     dtype = model0.dtype
     iters = int(options.texture_iters or 0)
@@ -84,46 +89,52 @@ def texture_round(views: list, state, options, *, outdir: str | Path | None = No
     with torch.no_grad():
         grid0 = model0.density_grid(state)
     spec = grid0.spec
+    box = [list(spec.lower), list(spec.upper)]
     v0 = grid0.values.detach().double()
     v0 = torch.where(v0 > 0, v0.clamp_min(FLOOR_DENSITY), torch.full_like(v0, FLOOR_OUTSIDE))
     x = softplus_inv(v0).to(dtype).requires_grad_(True)
     opt = torch.optim.Adam([x], lr=float(options.texture_lr))
     history: list = []
     best: dict = dict(image_loss=math.inf, x=x.detach().clone(), iteration=0)
-    start = 0
+    start, elapsed_before, last_dt = 0, 0.0, 0.0
     ckpt = Path(outdir) / TEXTURE_CHECKPOINT if outdir is not None else None
-    elapsed_before = 0.0
     if resume and ckpt is not None and ckpt.is_file():
-        ck = load_checkpoint(ckpt)
-        if ck.get("fingerprint") == fingerprint and tuple(ck["x"].shape) == tuple(x.shape):
+        try:
+            ck = load_checkpoint(ckpt)
+        except CloudfitInputError:  # unreadable or of another version: start the round afresh
+            ck = {}
+            ckpt.unlink()
+        if ck.get("fingerprint") == fingerprint and tuple(ck["x"].shape) == tuple(x.shape) and ck.get("box") == box:
             with torch.no_grad():
                 x.copy_(ck["x"])
             opt.load_state_dict(ck["adam"])
             history, start = list(ck["history"]), int(ck["iteration"])
             best = dict(image_loss=float(ck["best_image_loss"]), x=ck["best_x"], iteration=int(ck["best_iteration"]))
-            elapsed_before = float(ck["elapsed_s"])
+            elapsed_before, last_dt = float(ck["elapsed_s"]), float(ck["last_dt"])
+    resumed_from = start
 
     def elapsed() -> float:
         return elapsed_before + time.perf_counter() - t0
 
-    def image_loss(xx: torch.Tensor) -> torch.Tensor:
+    def render_all(xx: torch.Tensor):
+        """(summed image loss, [(image, alpha)] per view) of the density softplus(xx)."""
         grid = DensityGrid(F.softplus(xx), spec)
-        total = xx.new_zeros(())
+        total, images = xx.new_zeros(()), []
         for model, data, loss_fn in views:
-            img, _, _ = model.render_grid(state, grid, data.width, data.height, data.level, None)
+            img, alpha, _ = model.render_grid(state, grid, data.width, data.height, data.level, None)
             total = total + loss_fn.total(img).to(xx.dtype)
-        return total
+            images.append((img, alpha))
+        return total, images
 
     limit = float(options.texture_time_limit_s)
     stopped = "texture_iters"
-    last_dt = 0.0
     for it in range(start, iters):
         if limit > 0 and elapsed() + last_dt > limit:
             stopped = "texture_time_limit_s"
             break
         t_it = time.perf_counter()
         opt.zero_grad()
-        li = image_loss(x)
+        li, _ = render_all(x)
         loss = li + float(options.texture_smooth) * smoothness(x)
         if not torch.isfinite(loss):
             stopped = "non-finite loss"
@@ -136,28 +147,33 @@ def texture_round(views: list, state, options, *, outdir: str | Path | None = No
         last_dt = time.perf_counter() - t_it
         history.append(dict(iteration=it + 1, image_loss=value, loss=float(loss.detach()), time_s=elapsed()))
         done = it + 1
-        if ckpt is not None and options.checkpoint_every and done % options.checkpoint_every == 0 and done < iters:
-            save_checkpoint(ckpt, dict(fingerprint=fingerprint, x=x.detach().clone(), adam=opt.state_dict(),
+        if options.checkpoint_every and done % options.checkpoint_every == 0 and done < iters:
+            clear_warm_starts()  # with or without a checkpoint file, so both runs are the same run
+            if ckpt is None:
+                continue
+            save_checkpoint(ckpt, dict(fingerprint=fingerprint, box=box, x=x.detach().clone(), adam=opt.state_dict(),
                                        history=history, iteration=done, best_image_loss=best["image_loss"],
-                                       best_x=best["x"], best_iteration=best["iteration"], elapsed_s=elapsed()))
+                                       best_x=best["x"], best_iteration=best["iteration"], elapsed_s=elapsed(),
+                                       last_dt=last_dt))
             if stop_after is not None and done >= stop_after:
                 return TextureResult(DensityGrid(F.softplus(x.detach()), spec), [], history, dict(killed=True))
-    # the last step's iterate has not been evaluated yet: once more, without a gradient
     with torch.no_grad():
-        if history:
-            value = float(image_loss(x))
-            if value < best["image_loss"]:
-                best = dict(image_loss=value, x=x.detach().clone(), iteration=len(history))
+        # the last step's iterate has not been evaluated yet: once, and its images kept if it is the best
+        images = None
+        if history and stopped != "non-finite loss":
+            value_t, imgs = render_all(x)
+            if float(value_t) < best["image_loss"]:
+                best = dict(image_loss=float(value_t), x=x.detach().clone(), iteration=len(history))
+                images = imgs
         density = DensityGrid(F.softplus(best["x"]), spec)
-        images = []
-        for model, data, _ in views:
-            img, alpha, _ = model.render_grid(state, density, data.width, data.height, data.level, None)
-            images.append((img.double().numpy(), alpha.double().numpy()))
+        if images is None:
+            images = render_all(best["x"])[1]
+        images = [(img.double().numpy(), alpha.double().numpy()) for img, alpha in images]
     info = dict(iterations=len(history), best_iteration=int(best["iteration"]), stopped_by=stopped,
                 image_loss_start=history[0]["image_loss"] if history else None,
                 image_loss=best["image_loss"] if history else None, lr=float(options.texture_lr),
                 smooth=float(options.texture_smooth), shape=list(spec.shape), voxels=spec.num_voxels,
-                time_s=elapsed())
+                resumed_from=resumed_from, time_s=elapsed())
     if ckpt is not None and ckpt.is_file():
         ckpt.unlink()
     return TextureResult(density, images, history, info)
