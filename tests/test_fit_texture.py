@@ -33,7 +33,7 @@ def _views(target, options, dtype="float32"):
 
 
 def test_defaults_by_target_kind():
-    assert FitOptions().texture_iters_for("photo") == 40
+    assert FitOptions().texture_iters_for("photo") == 100
     assert FitOptions().texture_iters_for("render") == 0
     assert FitOptions(texture_iters=3).texture_iters_for("render") == 3
 

@@ -33,7 +33,8 @@ PHOTO_MAX_BALLS = 48
 #: ``detail_balls`` default for photos (renders: 0): the fractal-detail round's children
 PHOTO_DETAIL_BALLS = 48
 #: ``texture_iters`` default for photos (renders: 0): the voxel texture round's Adam iterations
-PHOTO_TEXTURE_ITERS = 40
+#: (40 in the first photo run, where the cloud RMSE was still falling at the 40th on N031 and N083)
+PHOTO_TEXTURE_ITERS = 100
 
 Weight = Annotated[float, Field(ge=0.0)]
 Count = Annotated[int, Field(ge=0)]
@@ -166,8 +167,8 @@ class FitOptions(Schema):
     texture_iters: int | None = key(None, (
         "after the fit (and its uncertainties), free one density per voxel of the fitted cloud's grid and fit the images' "
         "fine texture with this many Adam iterations (cloudfit.fit.texture; the reported parameters stay the metaball fit's, "
-        "the image, the metrics and fitted_density.npz are the textured cloud's; 0 = off; default: 40 for photos, 0 for "
-        "renders)"), ge=0, le=10000)
+        "the image, the metrics and fitted_density.npz are the textured cloud's; 0 = off; default: 100 for photos (most "
+        "stop at texture_time_limit_s), 0 for renders)"), ge=0, le=10000)
     texture_time_limit_s: float = key(300.0, (
         "the texture round stops when one more iteration would pass this many seconds of it (its own budget, beside "
         "time_limit_s; 0 = no limit)"), unit="s", ge=0.0)
