@@ -17,7 +17,10 @@ support start nearly empty (1e-6) and grow only slowly, so the texture stays whe
 What it is not: from one view, density along a pixel's ray is not determined (the texture goes
 where the gradient puts it, mostly the first optical depths seen), so ``fitted_density.npz`` is an
 image-matching refinement, not a 3-D retrieval; the reported g, albedo, optical thickness and their
-sigmas are the metaball fit's. Checkpointed every ``checkpoint_every`` iterations into
+sigmas are the metaball fit's. Its gain is in-sample: with random 4 px blocks of a photo held out of
+the loss, the held-out blocks got worse on N091 (7.0 -> 11.6 % cloud RMSE) and a little better on
+N083 (13.2 -> 11.6 %) while the fitted ones improved to 5.1 / 6.7 %
+(``experiments/photo_texture_holdout.py``). Checkpointed every ``checkpoint_every`` iterations into
 ``texture_checkpoint.pt`` beside the fit's own checkpoint; a resumed round continues bit-identically.
 """
 
