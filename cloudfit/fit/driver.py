@@ -98,29 +98,37 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
         return _fit(target, options, outdir, resume, progress, stop_after, write_outputs)
 
 
+def image_metrics(targets, images, info) -> tuple[dict, list]:
+    """(metrics, per-view metrics) of fitted images [(image (H, W, 3), alpha)] against their targets:
+    relative RMSE over the weighted pixels and over the weighted cloud pixels, SSIM over the image and
+    the cloud. With several views the metrics are the worst view's and ``info["views"]`` lists each."""
+    from cloudfit.fit.losses import relative_rmse, ssim_value
+
+    per_view = []
+    for vt, (vi, _) in zip(targets, images, strict=True):
+        valid = vt.weight > 0
+        per_view.append(dict(image_rel_rmse=relative_rmse(vi, vt.image, valid),
+                             cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
+                             ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
+    metrics = dict(per_view[0])
+    if len(targets) > 1:
+        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in per_view),
+                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in per_view),
+                       ssim=min(m["ssim"] for m in per_view), cloud_ssim=min(m["cloud_ssim"] for m in per_view))
+        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, per_view, strict=True)]
+    return metrics, per_view
+
+
 def texture_stage(state, final_obj, targets, options, metrics, view_metrics, info, outdir, fp, resume):
     """The voxel texture round (``cloudfit.fit.texture``) after the fit: its images become the fit's
     images and metrics; the metaball model's metrics move to ``metrics["metaball"]``, the round's log to
     ``info["texture"]``. Returns (fit image, fit alpha, view images, density grid) of the textured cloud."""
-    from cloudfit.fit.losses import relative_rmse, ssim_value
     from cloudfit.fit.views import objective_views
 
     views = [(o.model, o.data, o.loss_fn) for o in objective_views(final_obj)]  # the final evaluation's models
     tex = texture_round(views, state, options, outdir=outdir, fingerprint=fp, resume=resume)
-    keys = ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")
-    new_views = []  # every metric first, then applied at once: a failure leaves the metaball ones whole
-    for vt, (vi, _) in zip(targets, tex.images, strict=True):
-        valid = vt.weight > 0
-        new_views.append(dict(image_rel_rmse=relative_rmse(vi, vt.image, valid),
-                              cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
-                              ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
-    new = dict(new_views[0])
-    if len(targets) > 1:
-        new.update(image_rel_rmse=max(m["image_rel_rmse"] for m in new_views),
-                   cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in new_views),
-                   ssim=min(m["ssim"] for m in new_views), cloud_ssim=min(m["cloud_ssim"] for m in new_views))
-        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, new_views, strict=True)]
-    metrics["metaball"] = {k: metrics[k] for k in keys}
+    new, new_views = image_metrics(targets, tex.images, info)  # all first: a failure leaves the metaball ones whole
+    metrics["metaball"] = {k: metrics[k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")}
     metrics.update(new)
     for m, n in zip(view_metrics, new_views, strict=True):
         m.update(n)
@@ -132,7 +140,7 @@ def texture_stage(state, final_obj, targets, options, metrics, view_metrics, inf
 def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path | None, resume: bool, progress: bool,
          stop_after: int | None, write_outputs: bool) -> FitResult:
     from cloudfit.fit.checkpoint import CHECKPOINT_NAME, fingerprint, load_checkpoint, save_checkpoint
-    from cloudfit.fit.losses import Objective, build_levels, relative_rmse, ssim_value
+    from cloudfit.fit.losses import Objective, build_levels, relative_rmse
     from cloudfit.fit.params import CloudState, FitParameters
     from cloudfit.fit.priors import Prior, build_priors, stage_prior_weight
     from cloudfit.fit.views import MultiViewObjective
@@ -627,26 +635,15 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         u_star = final_params.pack(state)
     from cloudfit.fit.views import objective_views
 
-    view_images, view_metrics, final_loss = [], [], 0.0
+    view_images, final_loss = [], 0.0
     with torch.no_grad():
-        for vt, vobj in zip(targets, objective_views(final_obj), strict=True):
+        for vobj in objective_views(final_obj):
             img, alpha = vobj.image(u_star)
             final_loss += float(vobj.loss_fn.total(img))
-            vi, va = img.double().numpy(), alpha.double().numpy()
-            valid = vt.weight > 0
-            view_images.append((vi, va))
-            view_metrics.append(dict(
-                image_rel_rmse=relative_rmse(vi, vt.image, valid),
-                cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
-                ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
+            view_images.append((img.double().numpy(), alpha.double().numpy()))
     fit_img, fit_alpha = view_images[0]
     valid = target.weight > 0
-    metrics = dict(view_metrics[0])
-    if len(targets) > 1:  # over all views: the worst view's errors, and every view's
-        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in view_metrics),
-                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in view_metrics),
-                       ssim=min(m["ssim"] for m in view_metrics), cloud_ssim=min(m["cloud_ssim"] for m in view_metrics))
-        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, view_metrics, strict=True)]
+    metrics, view_metrics = image_metrics(targets, view_images, info)  # multi-view: the worst view's, and each
     if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
             and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
         message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"

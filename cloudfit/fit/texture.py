@@ -41,8 +41,8 @@ from forward.grid import DensityGrid
 TEXTURE_CHECKPOINT = "texture_checkpoint.pt"
 #: starting density of the voxels inside some ball's support whose metaball density is lower
 FLOOR_DENSITY = 1e-3
-#: starting density of the voxels outside every ball's support: a haze of optical depth below 1e-3
-#: across any fitted cloud's box (extinction <= 300 / km, box <= 3 km), where FLOOR_DENSITY gave the
+#: starting density of the voxels outside every ball's support: a haze of optical depth 1.5e-4 across
+#: a photo fit's box (extinction 30 / km, boxes about 5 km on the shared photos), where FLOOR_DENSITY gave the
 #: first photo run a visible haze over the sky (N017: alpha 0.9 % median on its sky pixels); Adam's
 #: steps are scale-free (about texture_lr in x, i.e. in log density, per step), so these voxels can
 #: grow where the image asks for cloud, but slowly: 40 steps take them to about 5e-5
