@@ -154,14 +154,14 @@ def test_photo_texture_gradient_matches_finite_differences():
 
 
 def test_a_failing_texture_round_leaves_the_metaball_fit(monkeypatch):
-    import cloudfit.fit.driver as driver
+    import cloudfit.fit.evaluate as evaluate
 
     def boom(*args, **kwargs):
         raise MemoryError("no room for the grid")
 
     target = tiny_target(2, n=3, size=24, res=16)
     ref = fit(target, quick(max_balls=1, iters=[4, 4], texture_iters=0), progress=False)
-    monkeypatch.setattr(driver, "texture_round", boom)
+    monkeypatch.setattr(evaluate, "texture_round", boom)
     res = fit(target, quick(max_balls=1, iters=[4, 4], texture_iters=5), progress=False)
     assert res.success and "no room for the grid" in res.info["texture"]["error"]
     assert res.texture_density is None and "metaball" not in res.metrics

@@ -270,9 +270,10 @@ def test_g_undetermined_where_the_free_stage_ends_reruns_the_stage_with_g_held(m
     again from its start with g held at the prior's mean, once. The information fractions are
     forced (0.9 at the start, 0.1 at the end) by wrapping the posterior; the control flow, the held
     value, the report and the rerun's iterations are real."""
-    import cloudfit.fit.driver as driver
+    import cloudfit.fit.evaluate as evaluate
+    import cloudfit.fit.g_hold as g_hold
 
-    real = driver.uncertainties
+    real = g_hold.uncertainties
     calls = []
 
     def forced(*a, **k):
@@ -282,7 +283,8 @@ def test_g_undetermined_where_the_free_stage_ends_reruns_the_stage_with_g_held(m
             out["_meta"]["determination"]["g"]["information_fraction"] = 0.9 if len(calls) == 1 else 0.1
         return out
 
-    monkeypatch.setattr(driver, "uncertainties", forced)
+    monkeypatch.setattr(g_hold, "uncertainties", forced)  # the hold's checks
+    monkeypatch.setattr(evaluate, "uncertainties", forced)  # the final posterior
     t = _tiny()
     opts = FitOptions(prior_g=[0.6, 0.05], g_init=0.6, levels=1, iters=[10, 8], max_balls=4, model="scene",
                       checkpoint_every=0)

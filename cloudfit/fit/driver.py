@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cloudfit.fit.evaluate import final_uncertainties, image_metrics, texture_stage
+from cloudfit.fit.g_hold import GHold
 from cloudfit.fit.options import FitOptions
 from cloudfit.fit.result import FitResult, FitStatus
 from cloudfit.fit.setup import (
@@ -21,16 +23,12 @@ from cloudfit.fit.setup import (
     fit_render_settings,
     initial_state,
     level_resolution,
-    model_check_name,
-    model_check_settings,
     photo_camera,
     pinned_auto_settings,
 )
 from cloudfit.fit.structure import detail_round, prune_unseen, seen_by_loss, structure_round
 from cloudfit.fit.targets import Target
-from cloudfit.fit.texture import texture_round
-from cloudfit.fit.uncertainty import uncertainties
-from forward.budget import MemoryBudgetError
+from cloudfit.fit.torch_solvers import make_solver
 
 __all__ = ["fit", "build_model", "initial_state", "structure_round", "level_resolution", "photo_camera",
            "fit_render_settings", "final_render_settings"]
@@ -39,29 +37,6 @@ __all__ = ["fit", "build_model", "initial_state", "structure_round", "level_reso
 # ---------------------------------------------------------------------------------------------
 # the fit loop
 # ---------------------------------------------------------------------------------------------
-
-def _make_solver(name, objective, u0, options, n_iters):
-    if name in ("adam", "lbfgs"):
-        from cloudfit.fit.torch_solvers import make_torch_solver
-
-        return make_torch_solver(name, objective, u0, options, n_iters)
-    from cloudfit.fit.torch_solvers import make_torch_solver
-
-    try:
-        from cloudfit.fit.jax_bridge import BridgeAdjointError
-        from cloudfit.fit.jax_solvers import make_jax_solver
-    except ImportError as exc:  # pragma: no cover - jax / optimistix not installed
-        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
-        solver.message = f"optimistix unavailable ({exc}); used torch L-BFGS instead of {name}"
-        return solver
-    try:
-        return make_jax_solver(name, objective, u0, options, n_iters)
-    except BridgeAdjointError as exc:
-        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
-        solver.fallback = f"{name} -> lbfgs: {exc}"
-        solver.message = f"used torch L-BFGS instead of {name}: {exc}"
-        return solver
-
 
 class _Progress:
     def __init__(self, total, enabled):
@@ -96,45 +71,6 @@ def fit(target: Target | list, options: FitOptions | None = None, outdir: str | 
 
     with warm_starts():
         return _fit(target, options, outdir, resume, progress, stop_after, write_outputs)
-
-
-def image_metrics(targets, images, info) -> tuple[dict, list]:
-    """(metrics, per-view metrics) of fitted images [(image (H, W, 3), alpha)] against their targets:
-    relative RMSE over the weighted pixels and over the weighted cloud pixels, SSIM over the image and
-    the cloud. With several views the metrics are the worst view's and ``info["views"]`` lists each."""
-    from cloudfit.fit.losses import relative_rmse, ssim_value
-
-    per_view = []
-    for vt, (vi, _) in zip(targets, images, strict=True):
-        valid = vt.weight > 0
-        per_view.append(dict(image_rel_rmse=relative_rmse(vi, vt.image, valid),
-                             cloud_rel_rmse=relative_rmse(vi, vt.image, vt.cloud & valid),
-                             ssim=ssim_value(vi, vt.image), cloud_ssim=ssim_value(vi, vt.image, vt.cloud)))
-    metrics = dict(per_view[0])
-    if len(targets) > 1:
-        metrics.update(image_rel_rmse=max(m["image_rel_rmse"] for m in per_view),
-                       cloud_rel_rmse=max(m["cloud_rel_rmse"] for m in per_view),
-                       ssim=min(m["ssim"] for m in per_view), cloud_ssim=min(m["cloud_ssim"] for m in per_view))
-        info["views"] = [dict(path=str(vt.path), **m) for vt, m in zip(targets, per_view, strict=True)]
-    return metrics, per_view
-
-
-def texture_stage(state, final_obj, targets, options, metrics, view_metrics, info, outdir, fp, resume):
-    """The voxel texture round (``cloudfit.fit.texture``) after the fit: its images become the fit's
-    images and metrics; the metaball model's metrics move to ``metrics["metaball"]``, the round's log to
-    ``info["texture"]``. Returns (fit image, fit alpha, view images, density grid) of the textured cloud."""
-    from cloudfit.fit.views import objective_views
-
-    views = [(o.model, o.data, o.loss_fn) for o in objective_views(final_obj)]  # the final evaluation's models
-    tex = texture_round(views, state, options, outdir=outdir, fingerprint=fp, resume=resume)
-    new, new_views = image_metrics(targets, tex.images, info)  # all first: a failure leaves the metaball ones whole
-    metrics["metaball"] = {k: metrics[k] for k in ("image_rel_rmse", "cloud_rel_rmse", "ssim", "cloud_ssim")}
-    metrics.update(new)
-    for m, n in zip(view_metrics, new_views, strict=True):
-        m.update(n)
-    info["texture"] = dict(tex.info, metaball_cloud_rel_rmse=metrics["metaball"]["cloud_rel_rmse"],
-                           cloud_rel_rmse=metrics["cloud_rel_rmse"])
-    return tex.images[0][0], tex.images[0][1], tex.images, tex.density
 
 
 def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path | None, resume: bool, progress: bool,
@@ -203,71 +139,6 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         held = tuple(g for g in free if g not in ("g", "albedo"))
         return held or free
 
-    def g_is_undetermined(state, groups, stage) -> bool:
-        """Whether the image leaves g to its prior (``hold_g_below_information``): the Laplace
-        posterior over g and what trades against it (``uncertainty.OPTICS_GROUPS``, the density and
-        size scales) at the stage's start, g free with its prior (``info["g_hold"]``)."""
-        if not g_hold_enabled():
-            return False
-        if info.get("g_hold", {}).get("decided_at") == "end":  # the stage's rerun after the end check
-            return True
-        params_ = FitParameters.for_state(groups, state, **param_kw)
-        u0 = params_.pack(state)
-        obj = objective_for(state, params_, stage, u0)
-        obj.with_prior_weight(stage_prior_weight(obj, u0, options.noise_block_px)["variance"])
-        frac = g_information(obj, u0)
-        if frac is None:  # the check is advice: without it g stays free
-            return False
-        held = frac < options.hold_g_below_information
-        info["g_hold"] = dict(held=held, information_fraction=frac, threshold=options.hold_g_below_information,
-                              value=float(state.g), decided_at="start")
-        structure.append(dict(stage=stage, action="g held" if held else "g free", balls=state.num_balls,
-                              criterion=f"the image's information fraction on g at the stage's start {frac:.2f} "
-                                        f"{'<' if held else '>='} hold_g_below_information "
-                                        f"{options.hold_g_below_information:g}"))
-        return held
-
-    def g_hold_enabled() -> bool:
-        return options.hold_g_below_information > 0 and any(p.quantity == "g" for p in priors)
-
-    def g_information(obj, u) -> float | None:
-        """g's information fraction in the Laplace posterior of ``obj`` at u over g and what trades
-        against it (albedo, extinction, exposure, the density and size scales; None if it fails)."""
-        current = models[0].settings  # exact JVPs need the tight solves of the final posterior
-        set_settings(dataclasses.replace(current, ordinates_tol=min(current.ordinates_tol,
-                                                                    options.uncertainty_ordinates_tol)))
-        try:
-            unc_ = uncertainties(obj, u, "optics", options.noise_block_px)
-            return float(unc_["_meta"]["determination"]["g"]["information_fraction"])
-        except Exception as exc:  # keeps what an earlier check decided
-            info.setdefault("g_hold", dict(held=False))["error"] = f"{type(exc).__name__}: {exc}"
-            return None
-        finally:
-            set_settings(current)
-
-    def g_left_to_prior_at_end(obj, u) -> bool:
-        """After a last stage with g free: whether the image determines the g it ended at (the start's
-        check saw another g; backlit, g's information at 0.85 can be high and at the value the fit
-        moved to low). If not, the stage is to be run again with g held (``info["g_hold"]``)."""
-        if not g_hold_enabled():
-            return False
-        frac = g_information(obj, u)
-        if frac is None or frac >= options.hold_g_below_information:
-            if frac is not None:
-                info.setdefault("g_hold", {})["information_fraction_at_end"] = frac
-            return False
-        start = info.get("g_hold", {})
-        info["g_hold"] = dict(held=True, information_fraction=frac, threshold=options.hold_g_below_information,
-                              value=float(options.prior_g[0]), decided_at="end",
-                              information_fraction_at_start=start.get("information_fraction"),
-                              g_at_end_of_free_stage=float(obj.params.unpack(u, obj.base).g))
-        structure.append(dict(stage=n_stages - 1, action="g held (rerun)", balls=state.num_balls,
-                              criterion=f"the image's information fraction on g at the stage's end {frac:.2f} < "
-                                        f"hold_g_below_information {options.hold_g_below_information:g} "
-                                        f"(at its start {start.get('information_fraction', float('nan')):.2f}): the stage "
-                                        f"again from its start with g held at the prior's mean"))
-        return True
-
     elevation_min = 0.5 if (options.priors and options.sun_above_horizon and "sun" in free) else -89.5
     param_kw = dict(albedo_min=options.albedo_min, elevation_min=elevation_min)
     priors: list = []
@@ -313,6 +184,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                             options.solver, info=info)
             return res
 
+    g_hold = GHold(options, priors, info, structure, objective_for, models, param_kw, n_stages - 1)
     total_iters = sum(options.iters)
     bar = _Progress(total_iters, progress)
     bar.skip_to(len(history))
@@ -377,7 +249,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
             obj = objective_for(st, prm, 0, u0)
             if priors:
                 obj.with_prior_weight(stage_prior_weight(obj, u0, options.noise_block_px)["variance"])
-            slv = _make_solver(options.stage_solver(False), obj, u0, options, n_iters)
+            slv = make_solver(options.stage_solver(False), obj, u0, options, n_iters)
             finite = True
             for _ in range(n_iters):
                 loss_, conv_ = slv.step()
@@ -487,7 +359,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                 objective = objective_for(state, params, stage, u_prior, prior_weight)
             else:
                 stage_groups = stage_free(stage)
-                if stage == n_stages - 1 and "g" in stage_groups and g_is_undetermined(state, stage_groups, stage):
+                if stage == n_stages - 1 and "g" in stage_groups and g_hold.undetermined_at_start(state, stage_groups, stage):
                     stage_groups = tuple(g for g in stage_groups if g != "g")
                 params = FitParameters.for_state(stage_groups, state, **param_kw)
                 u_prior = params.pack(state)
@@ -501,7 +373,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                     info.setdefault("prior_weights", []).append(dict(stage=stage, weight=prior_weight,
                                                                      inflation=est["inflation"]))
             name = options.stage_solver(stage == n_stages - 1)
-            solver = _make_solver(name, objective, u_prior, options, n_iters)
+            solver = make_solver(name, objective, u_prior, options, n_iters)
             it0 = 0
             if resuming_here:
                 assert ck is not None
@@ -567,7 +439,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
                         and "best" in info.get("final_structure_rounds", {})):
                     final_round(state, stopped=True)  # a later pass cut short: the best pass is the result
                 break
-            if stage == n_stages - 1 and "g" in params.free and g_left_to_prior_at_end(objective, u_final):
+            if stage == n_stages - 1 and "g" in params.free and g_hold.left_to_prior_at_end(objective, u_final, state.num_balls):
                 # the image does not determine the g this stage ended at: the stage again from its start,
                 # g held at the prior's mean (at most once: g is then not free)
                 if time_limit is None or elapsed() + (elapsed() - stage_t0) <= time_limit:
@@ -653,49 +525,16 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         status = FitStatus.poor_fit
     unc = {}
     if options.uncertainty and math.isfinite(final_loss):
-        # the Jacobian by double-vjp JVPs is exact only to the tolerance of the iterative solves inside
-        # the model (the ordinates' GMRES at 1e-3 gave <v, J t> vs <J^T v, t> 2e-4 apart, and central
-        # differences of a solve at that tolerance are worse): solve tightly for these few columns
-        set_settings(dataclasses.replace(final_settings, ordinates_tol=min(final_settings.ordinates_tol,
-                                                                     options.uncertainty_ordinates_tol)))
-        try:
-            check = model_check_settings(final_settings, options, model.sky)
-            check_images, check_error = None, None
-            if check is not None:  # the same optimum through a finer model, once per view
-                set_settings(check)
-                try:
-                    with torch.no_grad():
-                        check_images = [vobj.image(u_star)[0] for vobj in objective_views(final_obj)]
-                except (MemoryError, MemoryBudgetError, RuntimeError) as exc:  # the finer grid out of memory
-                    if isinstance(exc, RuntimeError) and not isinstance(exc, torch.OutOfMemoryError) and \
-                            "allocate" not in str(exc):
-                        raise
-                    check_error, check = f"model check skipped: {type(exc).__name__}: {exc}", None
-                set_settings(dataclasses.replace(final_settings, ordinates_tol=min(
-                    final_settings.ordinates_tol, options.uncertainty_ordinates_tol)))
-            unc_obj, unc_u = final_obj, u_star
-            if "g" in free and "g" not in final_params.free:  # g held at its prior: its posterior there, with the prior
+
+        def uncertainty_objective():  # g held at its prior: its posterior there, with the prior
+            if "g" in free and "g" not in final_params.free:
                 params_g = FitParameters.for_state(tuple(final_params.free) + ("g",), state, **param_kw)
-                unc_obj = objective_for(state, params_g, n_stages - 1, None,
-                                        float(info.get("prior_weights", [{}])[-1].get("weight", 0.0)))
-                unc_u = params_g.pack(state)
-            unc = uncertainties(unc_obj, unc_u, options.uncertainty_params, options.noise_block_px, check_images,
-                                model_check_name(check) if check is not None else "")
-            if check_error is not None:
-                unc.setdefault("_meta", {})["model_check"] = dict(error=check_error)
-            if info.get("g_hold", {}).get("held") and "g" in unc.get("_meta", {}).get("determination", {}):
-                det = unc["_meta"]["determination"]["g"]
-                det["held"] = True
-                g_end = info["g_hold"].get("g_at_end_of_free_stage", float("nan"))
-                where = ("at the last stage's start" if info["g_hold"].get("decided_at") == "start" else
-                         f"where a pass with g free ended, at g = {g_end:.3f}")
-                det["statement"] = (f"not determined by the image (information fraction "
-                                    f"{info['g_hold']['information_fraction']:.2f} {where}): held at the prior's mean; "
-                                    f"the sigma is the prior's, narrowed by what the image says")
-        except Exception as exc:  # report, never crash at the end of a fit
-            unc = {"_meta": dict(error=f"{type(exc).__name__}: {exc}")}
-        finally:
-            set_settings(final_settings)
+                return objective_for(state, params_g, n_stages - 1, None,
+                                     float(info.get("prior_weights", [{}])[-1].get("weight", 0.0))), params_g.pack(state)
+            return final_obj, u_star
+
+        unc = final_uncertainties(final_obj, u_star, uncertainty_objective, final_settings, options, model.sky,
+                                  set_settings, info)
     n_texture, texture_density = options.texture_iters_for(target.kind), None
     if n_texture > 0 and status.ok and state is not None and state.num_balls > 0:
         try:

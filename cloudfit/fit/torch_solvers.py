@@ -185,3 +185,25 @@ def make_torch_solver(name: str, objective, u0, options, n_iters) -> StageSolver
     if name == "lbfgs":
         return LBFGSSolver(objective, u0, options, n_iters)
     raise ValueError(f"not a torch solver: {name}")
+
+
+def make_solver(name, objective, u0, options, n_iters):
+    """The stage's solver by name: torch's Adam / L-BFGS here, the optimistix ones through the JAX
+    bridge (``jax_solvers``); torch L-BFGS instead, with the reason in ``message`` (and ``fallback``),
+    where JAX is not installed or the bridge's adjoint check fails."""
+    if name in ("adam", "lbfgs"):
+        return make_torch_solver(name, objective, u0, options, n_iters)
+    try:
+        from cloudfit.fit.jax_bridge import BridgeAdjointError
+        from cloudfit.fit.jax_solvers import make_jax_solver
+    except ImportError as exc:  # pragma: no cover - jax / optimistix not installed
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.message = f"optimistix unavailable ({exc}); used torch L-BFGS instead of {name}"
+        return solver
+    try:
+        return make_jax_solver(name, objective, u0, options, n_iters)
+    except BridgeAdjointError as exc:
+        solver = make_torch_solver("lbfgs", objective, u0, options, n_iters)
+        solver.fallback = f"{name} -> lbfgs: {exc}"
+        solver.message = f"used torch L-BFGS instead of {name}: {exc}"
+        return solver
