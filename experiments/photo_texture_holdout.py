@@ -11,6 +11,12 @@ not improve; if it drew the cloud's structure, they improve about as the fitted 
 neighbours' pixels).
 
     OMP_NUM_THREADS=1 python experiments/photo_texture_holdout.py --fits out/tex2/keep --only ccsn_Cu-N091.jpg
+
+``--block 0`` holds nothing out (the round as the fit runs it); ``--start balls`` starts it as before
+2026-12-24 (no cloud hull: every voxel outside the balls at FLOOR_OUTSIDE), ``hull`` (the default) as
+the code does now; ``--iters N --time-limit 0`` fixes the round's length so that two starts compare
+at equal work whatever the machine's load. Also reported: the textured cloud's alpha on the sky
+pixels (median and mean: a haze over the sky shows there).
 """
 
 from __future__ import annotations
@@ -60,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--only", required=True, help="photo file name")
     ap.add_argument("--block", type=int, default=4)
     ap.add_argument("--smooth", type=float, default=None, help="texture_smooth (default: the fit's)")
+    ap.add_argument("--start", choices=("hull", "balls"), default="hull")
+    ap.add_argument("--iters", type=int, default=None, help="texture_iters (default: the fit's)")
+    ap.add_argument("--time-limit", type=float, default=None, help="texture_time_limit_s (default: the fit's)")
     ap.add_argument("--csv", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -69,6 +78,14 @@ def main(argv=None) -> int:
     opts = opts.replace(texture_iters=opts.texture_iters_for("photo"))
     if args.smooth is not None:
         opts = opts.replace(texture_smooth=args.smooth)
+    if args.iters is not None:
+        opts = opts.replace(texture_iters=args.iters)
+    if args.time_limit is not None:
+        opts = opts.replace(texture_time_limit_s=args.time_limit)
+    if args.start == "balls":  # the start before the cloud hull: nothing outside the balls' support
+        import cloudfit.fit.texture as texture_module
+
+        texture_module.cloud_hull = lambda spec, cameras, clouds: torch.zeros(spec.shape, dtype=torch.bool)
     target = load_target(Path(args.photos) / args.only, max_size=opts.max_size, kind="photo")
     model, _, _ = build_model(target, opts)
     fm = {k: v for k, v in rep["info"]["final_model"].items() if v is not None}
@@ -76,8 +93,11 @@ def main(argv=None) -> int:
     H, W = target.image.shape[:2]
     rng = np.random.default_rng(0)
     b = args.block
-    held_blocks = rng.random(((H + b - 1) // b, (W + b - 1) // b)) < 0.5
-    held = np.kron(held_blocks, np.ones((b, b), bool))[:H, :W]
+    if b > 0:
+        held_blocks = rng.random(((H + b - 1) // b, (W + b - 1) // b)) < 0.5
+        held = np.kron(held_blocks, np.ones((b, b), bool))[:H, :W]
+    else:
+        held = np.zeros((H, W), bool)
     weight = np.where(held, 0.0, target.weight)
     data = build_levels(target.image, weight, target.cloud, 1, model.dtype, opts.loss_mask)[0]
     loss_fn = LossFunction(opts.loss, data, opts.log_eps)
@@ -86,13 +106,18 @@ def main(argv=None) -> int:
     tex = texture_round([(model, data, loss_fn)], state, opts)
     img1 = tex.images[0][0]
     cloud = target.cloud & (target.weight > 0)
-    row = dict(photo=args.only, block_px=b, texture_smooth=opts.texture_smooth, held_cloud_px=int((cloud & held).sum()),
+    sky = ~target.cloud & (target.weight > 0)
+    alpha1 = tex.images[0][1]
+    row = dict(photo=args.only, block_px=b, start=args.start, texture_smooth=opts.texture_smooth,
+               held_cloud_px=int((cloud & held).sum()),
                kept_cloud_px=int((cloud & ~held).sum()),
                iterations=tex.info["iterations"], stopped_by=tex.info["stopped_by"],
                held_metaballs=relative_rmse(img0, target.image, cloud & held),
                held_textured=relative_rmse(img1, target.image, cloud & held),
                kept_metaballs=relative_rmse(img0, target.image, cloud & ~held),
-               kept_textured=relative_rmse(img1, target.image, cloud & ~held), time_s=tex.info["time_s"])
+               kept_textured=relative_rmse(img1, target.image, cloud & ~held),
+               sky_alpha_median=float(np.median(alpha1[sky])) if sky.any() else float("nan"),
+               sky_alpha_mean=float(np.mean(alpha1[sky])) if sky.any() else float("nan"), time_s=tex.info["time_s"])
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
     if args.csv:
         out = Path(args.csv)

@@ -166,3 +166,36 @@ def test_a_failing_texture_round_leaves_the_metaball_fit(monkeypatch):
     assert res.success and "no room for the grid" in res.info["texture"]["error"]
     assert res.texture_density is None and "metaball" not in res.metrics
     np.testing.assert_array_equal(res.fit_image, ref.fit_image)
+
+
+def test_the_round_starts_from_the_balls_and_the_cloud_hull_and_nearly_empty_where_a_view_sees_sky():
+    """start_density: the metaballs' density (at least FLOOR_DENSITY) in their support, FLOOR_DENSITY
+    in the voxels outside the balls that project onto cloud pixels, FLOOR_OUTSIDE where they project
+    onto sky; checked voxel by voxel against each voxel centre's own projection."""
+    from cloudfit.fit.texture import FLOOR_DENSITY, FLOOR_OUTSIDE, start_density
+    from cloudfit.fit.voxels import cloud_hull
+
+    target = tiny_target(2, n=3, size=24, res=16)
+    opts = quick(max_balls=1, iters=[2, 2])
+    state = fit(target, opts, progress=False).state
+    views = _views(target, opts)
+    model, data, _ = views[0]
+    with torch.no_grad():
+        grid0 = model.density_grid(state)
+    rho = start_density(views, grid0)
+    balls = grid0.values.double() > 0
+    cam = model.camera_for(data.width, data.height)
+    hull = cloud_hull(grid0.spec, [cam], [data.cloud])
+    assert torch.equal(rho[balls], grid0.values.double()[balls].clamp_min(FLOOR_DENSITY))
+    out = ~balls
+    assert (hull & out).any() and (~hull & out).any()  # both kinds of empty voxel occur
+    assert torch.all(rho[hull & out] == FLOOR_DENSITY) and torch.all(rho[~hull & out] == FLOOR_OUTSIDE)
+    # the hull by hand: a voxel centre in view and on a cloud pixel
+    pts = grid0.spec.voxel_centres(dtype=torch.float64).reshape(-1, 3)
+    cam64 = dataclasses.replace(cam, position=cam.position.double(), look_at=cam.look_at.double(), up=cam.up.double())
+    xy = cam64.project(pts)
+    cloud = torch.as_tensor(data.cloud)
+    for k in torch.randperm(pts.shape[0], generator=torch.Generator().manual_seed(0))[:200].tolist():
+        ix, iy = int(np.floor(float(xy[k, 0]))), int(np.floor(float(xy[k, 1])))
+        expect = 0 <= ix < cam.width and 0 <= iy < cam.height and bool(cloud[iy, ix])
+        assert bool(hull.reshape(-1)[k]) == expect

@@ -6,13 +6,14 @@ texture finer than 3 px (``experiments/photo_texture_floor.py``, docs/fitting.md
 fit (and its uncertainties, which stay the metaball model's), this round frees one density per voxel
 of the grid the fit renders (the model's resolution and margin) and fits the same image loss:
 
-    rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, 1e-3)) inside the balls' support, softplus^-1(1e-6) outside
+    rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, 1e-3)) inside the balls' support and the views'
+                         cloud hull (voxels every view sees on cloud pixels), softplus^-1(1e-6) where a view sees sky
     L(x) = sum_views loss_view(image(rho)) + texture_smooth x mean_{neighbour pairs} (x_i - x_j)^2
 
 with Adam (step ``texture_lr`` in x), ``texture_iters`` iterations or ``texture_time_limit_s``; the
 iterate with the lowest image loss is the result. Optics, sun, sky, exposure and white balance stay
-the fit's. Rays march the whole grid box (not the balls' hull); the voxels outside every ball's
-support start nearly empty (1e-6) and grow only slowly, so the texture stays where the balls are.
+the fit's. Rays march the whole grid box (not the balls' hull); the voxels that a view sees on sky
+pixels start nearly empty (1e-6) and grow only slowly, so no haze spreads over the sky.
 
 What it is not: from one view, density along a pixel's ray is not determined (the texture goes
 where the gradient puts it, mostly the first optical depths seen), so ``fitted_density.npz`` is an
@@ -35,11 +36,12 @@ import torch
 import torch.nn.functional as F
 
 from cloudfit.fit.params import softplus_inv
-from cloudfit.fit.voxels import smoothness
+from cloudfit.fit.voxels import cloud_hull, smoothness
 from forward.grid import DensityGrid
 
 TEXTURE_CHECKPOINT = "texture_checkpoint.pt"
-#: starting density of the voxels inside some ball's support whose metaball density is lower
+#: starting density of the voxels inside some ball's support whose metaball density is lower, and of
+#: the voxels of the views' cloud hull outside the balls
 FLOOR_DENSITY = 1e-3
 #: starting density of the voxels outside every ball's support: a haze of optical depth 1.5e-4 across
 #: a photo fit's box (extinction 30 / km, boxes about 5 km on the shared photos), where FLOOR_DENSITY gave the
@@ -62,6 +64,18 @@ class TextureResult:
     images: list
     history: list
     info: dict = field(default_factory=dict)
+
+
+def start_density(views: list, grid0: DensityGrid) -> torch.Tensor:
+    """The round's starting density (nx, ny, nz) float64: the metaballs' where it is at least
+    FLOOR_DENSITY, FLOOR_DENSITY elsewhere in the balls' support and in the views' cloud hull
+    (``voxels.cloud_hull``: voxels every view sees on cloud pixels, so that a cloud the balls missed, a flat
+    base below them, can grow at Adam's pace from there), FLOOR_OUTSIDE where a view sees sky."""
+    v0 = grid0.values.detach().double().cpu()
+    cams = [model.camera_for(data.width, data.height) for model, data, _ in views]
+    hull = cloud_hull(grid0.spec, cams, [data.cloud for _, data, _ in views])
+    floor = torch.where(hull, torch.full_like(v0, FLOOR_DENSITY), torch.full_like(v0, FLOOR_OUTSIDE))
+    return torch.where(v0 > 0, v0.clamp_min(FLOOR_DENSITY), floor).to(grid0.values.device)
 
 
 def texture_round(views: list, state, options, *, outdir: str | Path | None = None, fingerprint: str = "",
@@ -93,9 +107,7 @@ def texture_round(views: list, state, options, *, outdir: str | Path | None = No
         grid0 = model0.density_grid(state)
     spec = grid0.spec
     box = [list(spec.lower), list(spec.upper)]
-    v0 = grid0.values.detach().double()
-    v0 = torch.where(v0 > 0, v0.clamp_min(FLOOR_DENSITY), torch.full_like(v0, FLOOR_OUTSIDE))
-    x = softplus_inv(v0).to(dtype).requires_grad_(True)
+    x = softplus_inv(start_density(views, grid0)).to(dtype).requires_grad_(True)
     opt = torch.optim.Adam([x], lr=float(options.texture_lr))
     history: list = []
     best: dict = dict(image_loss=math.inf, x=x.detach().clone(), iteration=0)

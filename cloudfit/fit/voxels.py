@@ -105,28 +105,53 @@ def _camera(section, dtype, device):
                          section.height)
 
 
+def _voxels_in_view(spec: GridSpec, cam):
+    """(inside (nx, ny, nz) bool, iy, ix long): the voxel centres in front of the camera and inside its
+    image, and the pixel each projects onto."""
+    pts = spec.voxel_centres(dtype=torch.float64)
+    cam64 = dataclasses.replace(cam, position=cam.position.detach().cpu().double(),
+                                look_at=cam.look_at.detach().cpu().double(), up=cam.up.detach().cpu().double())
+    xy = cam64.project(pts)
+    _, _, fwd = cam64.basis()
+    front = ((pts - cam64.position) * fwd).sum(-1) > 0
+    ix, iy = torch.floor(xy[..., 0]).long(), torch.floor(xy[..., 1]).long()
+    inside = front & (ix >= 0) & (ix < cam.width) & (iy >= 0) & (iy < cam.height)
+    return inside, iy, ix
+
+
+def _seen_on_sky(spec: GridSpec, cam, sky_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(seen, on sky): the voxels inside the camera's image, and those of them on a ``sky_mask`` pixel."""
+    inside, iy, ix = _voxels_in_view(spec, cam)
+    sky = torch.zeros(spec.shape, dtype=torch.bool)
+    sky[inside] = sky_mask[iy[inside], ix[inside]]
+    return inside, sky
+
+
 def carve_mask(spec: GridSpec, cameras: list, clouds: list, dilate_px: int = 1) -> torch.Tensor:
     """(nx, ny, nz) bool: voxel centres that some camera sees (in front of it, inside its image) on
     a pixel outside its cloud mask (``clouds[i]`` (H, W) bool) dilated by ``dilate_px`` pixels."""
     from scipy import ndimage
 
-    pts = spec.voxel_centres(dtype=torch.float64)
     carved = torch.zeros(spec.shape, dtype=torch.bool)
     for cam, cloud in zip(cameras, clouds, strict=True):
-        cam64 = dataclasses.replace(cam, position=cam.position.detach().cpu().double(),
-                                    look_at=cam.look_at.detach().cpu().double(), up=cam.up.detach().cpu().double())
         m = np.asarray(cloud, bool)
         if dilate_px > 0:
             m = ndimage.binary_dilation(m, iterations=int(dilate_px))
-        xy = cam64.project(pts)
-        _, _, fwd = cam64.basis()
-        front = ((pts - cam64.position) * fwd).sum(-1) > 0
-        ix, iy = torch.floor(xy[..., 0]).long(), torch.floor(xy[..., 1]).long()
-        inside = front & (ix >= 0) & (ix < cam.width) & (iy >= 0) & (iy < cam.height)
-        sky = torch.zeros(spec.shape, dtype=torch.bool)
-        sky[inside] = ~torch.as_tensor(m)[iy[inside], ix[inside]]
-        carved |= sky
+        carved |= _seen_on_sky(spec, cam, ~torch.as_tensor(m))[1]
     return carved
+
+
+def cloud_hull(spec: GridSpec, cameras: list, clouds: list) -> torch.Tensor:
+    """(nx, ny, nz) bool: the voxel centres that at least one camera sees inside its image and every
+    camera that sees them sees on a cloud pixel (``clouds[i]`` (H, W) bool): the visual hull of the
+    views' cloud masks, clipped to the grid (one view's is the cloud pixels' cone through the box)."""
+    seen = torch.zeros(spec.shape, dtype=torch.bool)
+    on_sky = torch.zeros(spec.shape, dtype=torch.bool)
+    for cam, cloud in zip(cameras, clouds, strict=True):
+        s, k = _seen_on_sky(spec, cam, ~torch.as_tensor(cloud, dtype=torch.bool).cpu())
+        seen |= s
+        on_sky |= k
+    return seen & ~on_sky
 
 
 def smoothness(x: torch.Tensor) -> torch.Tensor:
