@@ -19,7 +19,7 @@ the discrete ordinates at n = 2 on the scene's multiple-scattering grid (spacing
 n = 2 on a grid twice as coarse (2h, image A) and at n = 4 on the scene's grid (image C). Assuming
 errors ~ 1/n in angle and ~ h in space (first-order upwind sweeps),
 
-    spatial error at h        e_s = |B - A|
+    spatial error at h        e_s = 2 |B - A|   (SPATIAL_SAFETY: ~ h would give |B - A|; measured slower)
     angular error at n        e_a(n) = (4 / n) |C - B|
     converged image           L = C + (C - B) + (B - A) = 2 C - A
     ordinates' error          e(n) = sqrt(e_a(n)^2 + e_s^2)
@@ -28,13 +28,15 @@ errors ~ 1/n in angle and ~ h in space (first-order upwind sweeps),
 where |X| = sqrt(mean over cloud pixels X^2) / mean(L) (all colours; cloud: alpha > 0.5). For
 n >= 6 the error is predicted, not rendered. Measured against Mitsuba on the cumulus (sun; sun + sky;
 docs/multiple-scattering.md) the estimate ranks the candidates right and, since the TMS first order,
-is 1.7-3.1x the measured error of the ordinates (conservative: they converge faster than 1/n there;
-a 1/n^2 law fits the cumulus but is below the ordinates' own error on most single slab views, so it
-was not adopted). ``auto`` takes the first candidate in cost order with
-e <= tolerance; when none does, the cheapest candidate within a quarter of the tolerance of the best
-estimate (where the grid's own error dominates, more directions buy nearly nothing), reported as not
-meeting it (and, when the spatial error alone is above the tolerance, the report says to lower
-``render.ms_downsample``).
+was 1.7-3.1x the measured error of the ordinates with e_s = |B - A| (conservative: they converge
+faster than 1/n there; a 1/n^2 law fits the cumulus but is below the ordinates' own error on most
+single slab views, so it was not adopted). On 28 views of smaller 3-D clouds (the Mitsuba acceptance
+and three-view targets, experiments/auto_calibration.py) e_s = |B - A| was below the measured error
+on 15 of 58 ordinates cases, hence the factor 2 on the spatial term (``SPATIAL_SAFETY``).
+``auto`` takes the first candidate in cost order with e <= tolerance; when none does, the cheapest
+candidate within a quarter of the tolerance of the best estimate (where the grid's own error
+dominates, more directions buy nearly nothing), reported as not meeting it (and, when the spatial
+error alone is above the tolerance, the report says to lower ``render.ms_downsample``).
 
 What the estimate does not see (the report's ``not_estimated``): the ray march's step, the first
 order (exact at any voxel optical depth, forward/first_order.py), and departures from the assumed
@@ -58,6 +60,13 @@ if TYPE_CHECKING:
     from forward.render import RenderResult
 
 PREVIEW_PIXELS = 128
+#: the spatial error at h is taken as this times |B - A|. Error ~ h would make it 1; on 28 views of
+#: 3-D clouds against Mitsuba (experiments/auto_calibration.py: the acceptance set and the three-view
+#: targets, ~20 coarse cells across) 1 gave an estimate below the measured model error on 15 of 58
+#: resolved ordinates cases (down to 0.53x), all where |B - A| was 4.8-12 %: those grids are not yet in
+#: the h range (one seed refined ms_downsample 4 -> 2 -> 1 lost 7.5 then 7.7 points, not 7.5 then
+#: 3.8). 2 (error ~ h^0.58) leaves 1 of 58 below and the median estimate 1.8-2.4x the measured
+SPATIAL_SAFETY = 2.0
 UNMET_MARGIN = 0.25  # when no candidate meets the tolerance: the cheapest within this x tolerance of the best
 ORDINATES_LADDER = (2, 4, 6, 8)
 # a candidate: (label, multiple_scattering, ordinates_n)
@@ -157,7 +166,7 @@ def choose_settings(density, medium, sun, sky, camera, settings, ray_hull=None):
     spatial_estimated = mean_ref >= 0.5 * mean_c
     if not spatial_estimated:
         limit, mean_ref = img_c, mean_c
-    spatial = relative_norm(img_b - img_a, cloud, mean_ref) if spatial_estimated else 0.0
+    spatial = SPATIAL_SAFETY * relative_norm(img_b - img_a, cloud, mean_ref) if spatial_estimated else 0.0
     angular4 = relative_norm(img_c - img_b, cloud, mean_ref)
     errors: dict[str, float] = {}
     biases: dict[str, float] = {}
