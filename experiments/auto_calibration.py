@@ -17,8 +17,10 @@ methods), and its *measured* model error is taken against the Mitsuba image on 4
 alpha > 0.5: sqrt(max(RMSE^2 - floor^2, 0)) / the blocks' mean, with the floor the target's own noise
 from its two independent halves (RMS((a - b) / 2) on the blocks: the noise of their mean). The
 estimate is ``auto``'s (tolerance 1e-4, so that it reports every candidate; n = 8 predicted).
-A ratio estimate / measured >= 1 is conservative; where the floor is larger than the model error the
-measurement says only "below the floor" (flagged ``resolved = 0``: model error < floor / 2).
+``estimated_margin1`` is the ordinates' estimate with the spatial term as |B - A| (``SPATIAL_SAFETY``
+1, as before 2026-12-24), ``spatial_difference`` that |B - A|. A ratio estimate / measured >= 1 is
+conservative; where the floor is larger than the model error the measurement says only "below the
+floor" (flagged ``resolved = 0``: model error < floor / 2).
 
     OMP_NUM_THREADS=1 python experiments/auto_calibration.py [acceptance|multiview ...]
         -> docs/data/auto_calibration.csv (rows merged by set, seed, view, candidate)
@@ -30,6 +32,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import sys
 import time
 import tomllib
@@ -44,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 from cloudfit.fsutil import atomic_path  # noqa: E402
 from cloudfit.imageio import read_exr  # noqa: E402
 from cloudfit.scene import build_scene, parse_scene  # noqa: E402
-from forward.auto import candidates, choose_settings  # noqa: E402
+from forward.auto import SPATIAL_SAFETY, candidates, choose_settings  # noqa: E402
 from forward.render import render  # noqa: E402
 
 OUT = ROOT / "docs" / "data" / "auto_calibration.csv"
@@ -105,12 +108,20 @@ def calibrate(name: str, seed: int, view: int, image: Path, halves: Path, sd: di
                                        st.ray_hull())
     choose_s = time.perf_counter() - t
     est = report["estimated_error"]
+    spatial = report["spatial_error"]  # None where the coarser grid is out of range (not estimated)
+    difference = float(spatial) / SPATIAL_SAFETY if spatial is not None else None  # |B - A|
     rows = []
-    for label, _, _ in candidates():
+    for label, method, _ in candidates():
         row = dict(set=name, seed=seed, view=view, candidate=label, cloud_blocks=int(cloud.sum()),
                    estimated=round(float(est[label]), 4) if label in est else "",
-                   spatial_estimate=round(float(report["spatial_error"]), 4), floor=round(floor, 4),
-                   choose_seconds=round(choose_s, 2))
+                   spatial_estimated=int(bool(report["spatial_estimated"])), spatial_safety=SPATIAL_SAFETY,
+                   spatial_estimate=round(float(spatial), 4) if spatial is not None else "",
+                   spatial_difference=round(difference, 4) if difference is not None else "",
+                   floor=round(floor, 4), choose_seconds=round(choose_s, 2))
+        if method == "discrete_ordinates" and label in est and difference is not None:
+            # the same estimate with the spatial term as |B - A| (the margin 1), for the comparison
+            e = float(est[label])
+            row["estimated_margin1"] = round(math.sqrt(max(e * e - spatial ** 2, 0.0) + difference ** 2), 4)
         if label in images:
             Bi = blocks(images[label])[cloud]
             rmse = float(np.sqrt(((Bi - B_ref) ** 2).mean())) / mean
@@ -130,8 +141,9 @@ def merge(rows: list[dict]) -> None:
         with open(OUT, newline="") as f:
             old = {key(r): r for r in csv.DictReader(f)}
     old.update({key(r): r for r in rows})
-    fields = ["set", "seed", "view", "candidate", "cloud_blocks", "estimated", "block_rmse", "model_error", "floor",
-              "resolved", "ratio", "bias", "spatial_estimate", "seconds", "choose_seconds"]
+    fields = ["set", "seed", "view", "candidate", "cloud_blocks", "estimated", "estimated_margin1", "block_rmse",
+              "model_error", "floor", "resolved", "ratio", "bias", "spatial_estimated", "spatial_safety", "spatial_estimate",
+              "spatial_difference", "seconds", "choose_seconds"]
     ordered = sorted(old.values(), key=lambda r: (r["set"], int(r["seed"]), int(r["view"])))
     with atomic_path(OUT) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
@@ -153,8 +165,9 @@ def summary() -> None:
         res = [r for r in rs if r["resolved"] == "1" and r.get("ratio")]
         ratios = np.array([float(r["ratio"]) for r in res])
         below = sum(float(r["estimated"]) < float(r["model_error"]) for r in res)
+        below1 = sum(float(r["estimated_margin1"]) < float(r["model_error"]) for r in res if r.get("estimated_margin1"))
         rng = f"{np.median(ratios):.2f} ({ratios.min():.2f}-{ratios.max():.2f})" if len(ratios) else "-"
-        print(f"| {label} | {len(rs)} | {len(res)} | {rng} | {below} of {len(res)} | "
+        print(f"| {label} | {len(rs)} | {len(res)} | {rng} | {below} of {len(res)} ({below1} with margin 1) | "
               f"{np.median([float(r['model_error']) for r in rs]):.1%} | "
               f"{np.median([float(r['estimated']) for r in rs if r['estimated']]):.1%} |")
     # which candidate would auto choose at 5 %, and what did it measure
@@ -165,6 +178,8 @@ def summary() -> None:
     for rs in by_view.values():
         order = [c[0] for c in candidates()]
         rs = sorted(rs, key=lambda r: order.index(r["candidate"]))
+        if rs and rs[0].get("spatial_estimated") == "0":  # auto never reports the tolerance met there
+            continue
         pick = next((r for r in rs if r["estimated"] and float(r["estimated"]) <= 0.05), None)
         if pick is not None:
             met += 1

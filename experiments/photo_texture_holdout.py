@@ -101,6 +101,11 @@ def main(argv=None) -> int:
     weight = np.where(held, 0.0, target.weight)
     data = build_levels(target.image, weight, target.cloud, 1, model.dtype, opts.loss_mask)[0]
     loss_fn = LossFunction(opts.loss, data, opts.log_eps)
+    # the round's cloud-hull start reads the view's cloud mask: a held-out pixel must not tell it
+    # whether it is cloud or sky, so held pixels count as cloud there (they veto no voxel). (The
+    # rows of docs/data/photo_texture_start.csv with --block 4 --start hull were run before this
+    # line: their start knew the held-out blocks' mask, which can only have helped those blocks.)
+    data = dataclasses.replace(data, cloud=data.cloud | torch.as_tensor(held, device=data.cloud.device))
     with torch.no_grad():
         img0 = model.render(state.to(model.dtype), W, H)[0].double().numpy()
     tex = texture_round([(model, data, loss_fn)], state, opts)

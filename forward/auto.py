@@ -19,7 +19,7 @@ the discrete ordinates at n = 2 on the scene's multiple-scattering grid (spacing
 n = 2 on a grid twice as coarse (2h, image A) and at n = 4 on the scene's grid (image C). Assuming
 errors ~ 1/n in angle and ~ h in space (first-order upwind sweeps),
 
-    spatial error at h        e_s = 2 |B - A|   (SPATIAL_SAFETY: ~ h would give |B - A|; measured slower)
+    spatial error at h        e_s = 2 |B - A|   (SPATIAL_SAFETY, a margin: ~ h gives |B - A|, measured slower)
     angular error at n        e_a(n) = (4 / n) |C - B|
     converged image           L = C + (C - B) + (B - A) = 2 C - A
     ordinates' error          e(n) = sqrt(e_a(n)^2 + e_s^2)
@@ -32,7 +32,8 @@ was 1.7-3.1x the measured error of the ordinates with e_s = |B - A| (conservativ
 faster than 1/n there; a 1/n^2 law fits the cumulus but is below the ordinates' own error on most
 single slab views, so it was not adopted). On 28 views of smaller 3-D clouds (the Mitsuba acceptance
 and three-view targets, experiments/auto_calibration.py) e_s = |B - A| was below the measured error
-on 15 of 58 ordinates cases, hence the factor 2 on the spatial term (``SPATIAL_SAFETY``).
+on 15 of 58 ordinates cases, hence the margin 2 on the ordinates' spatial term (``SPATIAL_SAFETY``;
+L and so the none / diffusion estimates keep |B - A|).
 ``auto`` takes the first candidate in cost order with e <= tolerance; when none does, the cheapest
 candidate within a quarter of the tolerance of the best estimate (where the grid's own error
 dominates, more directions buy nearly nothing), reported as not meeting it (and, when the spatial
@@ -60,12 +61,15 @@ if TYPE_CHECKING:
     from forward.render import RenderResult
 
 PREVIEW_PIXELS = 128
-#: the spatial error at h is taken as this times |B - A|. Error ~ h would make it 1; on 28 views of
+#: a safety margin on the ordinates' spatial error term: e_s = SPATIAL_SAFETY x |B - A|, where error ~ h
+#: would make it 1 (the extrapolated image L = 2C - A and so the none / diffusion estimates keep the
+#: factor 1: this is a margin on the ordinates' estimate, not another convergence law). On 28 views of
 #: 3-D clouds against Mitsuba (experiments/auto_calibration.py: the acceptance set and the three-view
-#: targets, ~20 coarse cells across) 1 gave an estimate below the measured model error on 15 of 58
-#: resolved ordinates cases (down to 0.53x), all where |B - A| was 4.8-12 %: those grids are not yet in
-#: the h range (one seed refined ms_downsample 4 -> 2 -> 1 lost 7.5 then 7.7 points, not 7.5 then
-#: 3.8). 2 (error ~ h^0.58) leaves 1 of 58 below and the median estimate 1.8-2.4x the measured
+#: targets, 16-25 coarse cells across) |B - A| alone was below the measured model error on 15 of 58
+#: resolved ordinates cases (down to 0.53x), all where |B - A| was 4.8-12 %: such grids are not yet in
+#: the range where the error is ~ h (one of those clouds lost 7.5 and then 7.7 points from
+#: ms_downsample 4 to 2 to 1, where ~ h would lose 7.5 and 3.8). With 2, 1 of the 58 was below (0.95x)
+#: and the median estimate was 1.9-2.4x the measured error.
 SPATIAL_SAFETY = 2.0
 UNMET_MARGIN = 0.25  # when no candidate meets the tolerance: the cheapest within this x tolerance of the best
 ORDINATES_LADDER = (2, 4, 6, 8)

@@ -96,3 +96,24 @@ def test_voxel_init_and_volume_error_of_the_truth():
     cams = [build_scene(cfg.view(i), device="cpu").camera for i in range(3)]
     assert carve_mask(g.spec, cams, [np.zeros((12, 12), bool)] * 3).float().mean() > 0.8  # clear sky everywhere
     assert not carve_mask(g.spec, cams, [np.ones((12, 12), bool)] * 3).any()  # cloud everywhere
+
+
+def test_cloud_hull_of_several_views():
+    """cloud_hull: a voxel is in it if some camera sees it and every camera that sees it sees it on a
+    cloud pixel. With all-cloud masks the hull is every voxel some camera sees; one camera's sky
+    removes exactly the voxels that camera sees; a camera that does not see a voxel does not veto it."""
+    from cloudfit.fit.voxels import _voxels_in_view, cloud_hull
+
+    cfg = _scene(size=12)
+    balls = ([b["centre"] for b in cfg.density.metaballs], [b["radius"] for b in cfg.density.metaballs],
+             [b["density"] for b in cfg.density.metaballs])
+    g = voxel_init(balls, resolution=24, margin_voxels=3.0)
+    cams = [build_scene(cfg.view(i), device="cpu").camera for i in range(3)]
+    seen = [_voxels_in_view(g.spec, c)[0] for c in cams]
+    anyone = seen[0] | seen[1] | seen[2]
+    cloud = [np.ones((12, 12), bool)] * 3
+    assert torch.equal(cloud_hull(g.spec, cams, cloud), anyone)
+    sky_in_0 = [np.zeros((12, 12), bool), cloud[1], cloud[2]]
+    hull = cloud_hull(g.spec, cams, sky_in_0)
+    assert torch.equal(hull, anyone & ~seen[0])
+    assert bool((~seen[0] & (seen[1] | seen[2])).any())  # some voxels only the other cameras see: kept

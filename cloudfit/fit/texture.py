@@ -7,7 +7,8 @@ fit (and its uncertainties, which stay the metaball model's), this round frees o
 of the grid the fit renders (the model's resolution and margin) and fits the same image loss:
 
     rho = softplus(x),   x0 = softplus^-1(max(rho_metaballs, 1e-3)) inside the balls' support and the views'
-                         cloud hull (voxels every view sees on cloud pixels), softplus^-1(1e-6) where a view sees sky
+                         cloud hull (seen by some view, on cloud pixels in every view that sees them),
+                         softplus^-1(1e-6) elsewhere (seen on sky by some view, or by none)
     L(x) = sum_views loss_view(image(rho)) + texture_smooth x mean_{neighbour pairs} (x_i - x_j)^2
 
 with Adam (step ``texture_lr`` in x), ``texture_iters`` iterations or ``texture_time_limit_s``; the
@@ -69,8 +70,9 @@ class TextureResult:
 def start_density(views: list, grid0: DensityGrid) -> torch.Tensor:
     """The round's starting density (nx, ny, nz) float64: the metaballs' where it is at least
     FLOOR_DENSITY, FLOOR_DENSITY elsewhere in the balls' support and in the views' cloud hull
-    (``voxels.cloud_hull``: voxels every view sees on cloud pixels, so that a cloud the balls missed, a flat
-    base below them, can grow at Adam's pace from there), FLOOR_OUTSIDE where a view sees sky."""
+    (``voxels.cloud_hull``: seen by some view, and on cloud pixels in every view that sees them, so that
+    a cloud the balls missed, a flat base below them, can grow at Adam's pace from there), FLOOR_OUTSIDE
+    elsewhere (a view sees the voxel on sky, or none sees it)."""
     v0 = grid0.values.detach().double().cpu()
     cams = [model.camera_for(data.width, data.height) for model, data, _ in views]
     hull = cloud_hull(grid0.spec, cams, [data.cloud for _, data, _ in views])
