@@ -65,11 +65,11 @@ PREVIEW_PIXELS = 128
 #: would make it 1 (the extrapolated image L = 2C - A and so the none / diffusion estimates keep the
 #: factor 1: this is a margin on the ordinates' estimate, not another convergence law). On 28 views of
 #: 3-D clouds against Mitsuba (experiments/auto_calibration.py: the acceptance set and the three-view
-#: targets, 16-25 coarse cells across) |B - A| alone was below the measured model error on 15 of 58
+#: targets, 40-voxel grids: 20 coarse cells) |B - A| alone was below the measured model error on 15 of 58
 #: resolved ordinates cases (down to 0.53x), all where |B - A| was 4.8-12 %: such grids are not yet in
 #: the range where the error is ~ h (one of those clouds lost 7.5 and then 7.7 points from
 #: ms_downsample 4 to 2 to 1, where ~ h would lose 7.5 and 3.8). With 2, 1 of the 58 was below (0.95x)
-#: and the median estimate was 1.9-2.4x the measured error.
+#: and the median estimate was 1.85-2.4x the measured error.
 SPATIAL_SAFETY = 2.0
 UNMET_MARGIN = 0.25  # when no candidate meets the tolerance: the cheapest within this x tolerance of the best
 ORDINATES_LADDER = (2, 4, 6, 8)

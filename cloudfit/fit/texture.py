@@ -14,16 +14,19 @@ of the grid the fit renders (the model's resolution and margin) and fits the sam
 with Adam (step ``texture_lr`` in x), ``texture_iters`` iterations or ``texture_time_limit_s``; the
 iterate with the lowest image loss is the result. Optics, sun, sky, exposure and white balance stay
 the fit's. Rays march the whole grid box (not the balls' hull); the voxels that a view sees on sky
-pixels start nearly empty (1e-6) and grow only slowly, so no haze spreads over the sky.
+pixels (or that no view sees) start nearly empty (1e-6) and grow only slowly, so no haze spreads over
+the sky.
 
 What it is not: from one view, density along a pixel's ray is not determined (the texture goes
 where the gradient puts it, mostly the first optical depths seen), so ``fitted_density.npz`` is an
 image-matching refinement, not a 3-D retrieval; the reported g, albedo, optical thickness and their
 sigmas are the metaball fit's. Its gain is in-sample: with random 4 px blocks of a photo held out of
-the loss, the held-out blocks got worse on N091 (7.0 -> 11.6 % cloud RMSE) and a little better on
-N083 (13.2 -> 11.6 %) while the fitted ones improved to 5.1 / 6.7 %
-(``experiments/photo_texture_holdout.py``). Checkpointed every ``checkpoint_every`` iterations into
-``texture_checkpoint.pt`` beside the fit's own checkpoint; a resumed round continues bit-identically.
+the loss (``experiments/photo_texture_holdout.py``, 100 iterations, this start), the held-out blocks
+got worse on N091 (metaballs 7.0 -> 11.1 % cloud RMSE) and a little better on N083 (13.2 -> 12.3 %)
+while the fitted ones improved to 3.9 / 4.7 % (docs/data/photo_texture_start.csv; those runs' start
+also saw the held-out blocks' cloud mask, which can only have helped them). Checkpointed every
+``checkpoint_every`` iterations into ``texture_checkpoint.pt`` beside the fit's own checkpoint; a
+resumed round continues bit-identically.
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ TEXTURE_CHECKPOINT = "texture_checkpoint.pt"
 #: starting density of the voxels inside some ball's support whose metaball density is lower, and of
 #: the voxels of the views' cloud hull outside the balls
 FLOOR_DENSITY = 1e-3
-#: starting density of the voxels outside every ball's support: a haze of optical depth 1.5e-4 across
+#: starting density of the voxels outside the balls' support and the views' cloud hull (seen on sky by
+#: some view, or by none): a haze of optical depth 1.5e-4 across
 #: a photo fit's box (extinction 30 / km, boxes about 5 km on the shared photos), where FLOOR_DENSITY gave the
 #: first photo run a visible haze over the sky (N017: alpha 0.9 % median on its sky pixels); Adam's
 #: steps are scale-free (about texture_lr in x, i.e. in log density, per step), so these voxels can
