@@ -1,0 +1,81 @@
+"""Energy balance of the discrete-ordinates solve (``forward.ordinates``): how much power the
+discrete sweep creates or loses.
+
+At single-scattering albedo 1 every photon the sun's (delta-M scaled) beam deposits in the cloud
+leaves it again, so the diffuse power leaving the grid equals the deposited power exactly. The
+discrete sweep need not do so: its linear source between cell centres, with the trapezoidal optical
+depth, counts the source of the cell upwind of a sharp surface (where the beam is unattenuated)
+against the extinction of the cell downwind of it, and so emits more than the cell deposited where
+cells are optically thick. ``energy_balance`` measures the ratio outgoing / deposited on a given
+grid: 1 for exact transport; measured for the default sweep 1.00 for optically thin cells and up to
+1.4 on the fits' grids of thick clouds (docs/multiple-scattering.md, "Energy balance").
+
+Method: the grid is padded with empty cells by its own size on every side, the orders >= 2 are
+solved at albedo 1, and one more sweep of the converged source (beam included) with the identity as
+"harmonics" gives each direction's radiance in every cell. Every direction is swept along its
+dominant axis and moves at most one cell sideways per plane, so nothing that leaves the cloud
+reaches the padded grid's sides before the plane of the unpadded grid's downwind face: the whole
+padded plane there carries all the power emitted in that direction, outgoing = sum over directions
+of weight x |Omega_a| x cell face area x the plane's summed radiance. (The sweep moves the
+radiance in empty cells without loss: its stencils' weights sum to 1.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittance: torch.Tensor,
+                   sun_direction: torch.Tensor, n: int = 4, interpolation: str = "quadratic",
+                   tol: float = 1e-8) -> dict:
+    """Outgoing / deposited diffuse power of the orders >= 2 at albedo 1 on one grid.
+
+    Args:
+        sigma: (nx, ny, nz) extinction (km^-1) on the solve's grid; spacing: its voxel edges (km).
+        medium: for the phase function (its albedo is replaced by 1).
+        scaled_sun_transmittance: (nx, ny, nz) the delta-M scaled beam exp(-tau'_sun) as the cells'
+            scatterers see it (``forward.orders``' ``_scaled_sun_beam``).
+        sun_direction: (3,) towards the sun. n, interpolation: of the solve.
+    Returns:
+        dict: ``ratio`` (outgoing / deposited; 1 = conservative), ``outgoing``, ``deposited``
+        (km^2 per unit irradiance), ``max_cell_scaled_tau`` (the largest delta-M scaled optical
+        depth of a cell along its longest edge), ``gmres_iterations``. Float64 throughout; memory
+        and time of a solve on 27x the cells.
+    """
+    import forward.ordinates as o  # module attributes, so that an experiment may swap the sweep
+
+    D = torch.float64
+    sun = sun_direction.to(D) / sun_direction.to(D).norm()
+    nx, ny, nz = sigma.shape
+    pad = (nz, nz, ny, ny, nx, nx)
+    sig = F.pad(sigma.detach().to(D), pad)
+    beam = F.pad(scaled_sun_transmittance.detach().to(D), pad, value=1.0)
+    h = [float(v) for v in spacing]
+    one = torch.tensor(1.0, dtype=D)
+    coeff, info = o.ordinates_source(sig, h, one, medium, beam, sun, n=n, tol=tol, max_iter=5000,
+                                     interpolation=interpolation)
+    dm = o.delta_m_scaling(medium, one, n)
+    dirs, w = o.quadrature(n, dtype=D)
+    K = dirs.shape[0]
+    lvec = torch.arange(n, dtype=D)
+    beam_phase = (((2 * lvec + 1) / (4 * math.pi) * dm.chi)[:, None]
+                  * o.legendre_polynomials(n - 1, (dirs * -sun).sum(-1))).sum(0)
+    source = (torch.einsum("mxyz,km->kxyz", coeff[0], o.real_spherical_harmonics(n - 1, dirs))
+              + dm.albedo * beam[None] * beam_phase[:, None, None, None])
+    sig_s = dm.factor * sig
+    geometry = o.SweepGeometry(sig_s, h, dirs, interpolation)
+    radiance = o.sweep(geometry, torch.eye(K, dtype=D), torch.ones(K, dtype=D), source[None], None, None, None)[0]
+    outgoing = 0.0
+    volume = math.prod(h)
+    shape = (nx, ny, nz)
+    axis = (dirs.abs() / torch.tensor(h, dtype=D)).argmax(-1)
+    for k in range(K):  # each direction's plane flux at the unpadded grid's downwind face
+        a = int(axis[k])
+        plane = radiance[k].select(a, 2 * shape[a] - 1 if float(dirs[k, a]) > 0 else shape[a])
+        outgoing += float(plane.sum()) * abs(float(dirs[k, a])) * volume / h[a] * float(w[k])
+    deposited = float((sig_s * beam).sum()) * volume
+    return dict(ratio=outgoing / deposited if deposited > 0 else float("nan"), outgoing=outgoing, deposited=deposited,
+                max_cell_scaled_tau=float(sig_s.max()) * max(h), gmres_iterations=info.get("iterations"))
