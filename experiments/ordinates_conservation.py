@@ -30,6 +30,7 @@ Sweeps compared (the first is forward/sweep.py's; the others exist only here, as
         # -> docs/data/ordinates_conservation.csv (default: seeds 0-9, factors 1 and 0.05, grids 4 and 2)
     python experiments/ordinates_conservation.py mitsuba [seeds] [variants] [schemes]
         # -> docs/data/ordinates_conservation_mitsuba.csv (rows merged; a rerun skips those measured)
+    python experiments/ordinates_conservation.py summary   # the tables of docs/multiple-scattering.md
 
 One torch thread per process.
 """
@@ -236,7 +237,7 @@ def balance(seeds: list[int], factors: list[float], grids: list[int]) -> None:
                     rows.append(dict(seed=seed, tau_view=truth["optical_thickness"] * factor, g=truth["g"],
                                      phase=truth["phase"], extinction_factor=factor, ms_downsample=ds, scheme=scheme, **r))
                     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()}, flush=True)
-    _write(BALANCE_CSV, rows)
+                    _merge(BALANCE_CSV, rows[-1], ("seed", "extinction_factor", "ms_downsample", "scheme"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,6 +265,48 @@ def mitsuba(seeds: list[int], variants: list[str], schemes: list[str]) -> None:
                       " ".join(f"{v}: {r[v + '_bias']:+.3f} / {r[v + '_rmse_4x4']:.3f} (floor {r[v + '_floor_4x4']:.3f})"
                                for v in mme.VIEW_NAMES), f"{r['seconds']:.0f} s", flush=True)
                 _merge(MITSUBA_CSV, r, ("seed", "scheme", "variant"))
+
+
+def summary() -> None:
+    """The tables of docs/multiple-scattering.md ("Energy balance of the sweep") from the CSVs."""
+    import statistics
+
+    rows = _read(BALANCE_CSV)
+    print("| scheme | extinction | ms_downsample | median cloud cell tau' | outgoing / deposited: median (min - max) |")
+    print("|---|---|---|---|---|")
+    for scheme in SCHEMES:
+        for factor in sorted({r["extinction_factor"] for r in rows}, key=float, reverse=True):
+            for ds in sorted({r["ms_downsample"] for r in rows}, key=int, reverse=True):
+                sel = [r for r in rows if (r["scheme"], r["extinction_factor"], r["ms_downsample"]) == (scheme, factor, ds)]
+                if sel:
+                    ratio = [float(r["ratio"]) for r in sel]
+                    cell = statistics.median(float(r["median_cloud_cell_scaled_tau"]) for r in sel)
+                    print(f"| {scheme} | x {float(factor):g} | {ds} | {cell:.2f} | {statistics.median(ratio):.3f} "
+                          f"({min(ratio):.3f} - {max(ratio):.3f}) |")
+    views = ("front", "side", "towards_sun")
+    rows = _read(MITSUBA_CSV)
+    seeds = sorted({r["seed"] for r in rows}, key=int)
+    print()
+    print("| scheme, grid | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |")
+    print("|---|" + "---|" * (len(seeds) + 1))
+    floors = {s: statistics.mean(float(r[f"{v}_floor_4x4"]) for v in views) for r in rows for s in [r["seed"]]}
+    print("| Mitsuba's own noise floor | " + " | ".join(f"{100 * floors[s]:.1f}" for s in seeds)
+          + f" | {100 * statistics.mean(floors.values()):.1f} |")
+    for scheme in SCHEMES:
+        for name in VARIANTS:
+            cells, values = [], []
+            for s in seeds:
+                r = [x for x in rows if (x["seed"], x["scheme"], x["variant"]) == (s, scheme, name)]
+                if r:
+                    v = statistics.mean(float(r[0][f"{w}_rmse_4x4"]) for w in views)
+                    bias = float(r[0]["front_bias"])
+                    cells.append(f"{100 * v:.1f} ({100 * bias:+.0f})")
+                    values.append(v)
+                else:
+                    cells.append("")
+            if values:
+                mean = f"{100 * statistics.mean(values):.1f}" if len(values) == len(seeds) else ""
+                print(f"| {scheme}, {name} | " + " | ".join(cells) + f" | {mean} |")
 
 
 def _read(path: Path) -> list[dict]:
@@ -311,6 +354,8 @@ def main() -> None:
         variants = sys.argv[3].split(",") if len(sys.argv) > 3 else list(VARIANTS)
         schemes = sys.argv[4].split(",") if len(sys.argv) > 4 else list(SCHEMES)
         mitsuba(seeds, variants, schemes)
+    elif cmd == "summary":
+        summary()
     else:
         raise SystemExit(__doc__)
 

@@ -7,8 +7,9 @@ discrete sweep need not do so: its linear source between cell centres, with the 
 depth, counts the source of the cell upwind of a sharp surface (where the beam is unattenuated)
 against the extinction of the cell downwind of it, and so emits more than the cell deposited where
 cells are optically thick. ``energy_balance`` measures the ratio outgoing / deposited on a given
-grid: 1 for exact transport; measured for the default sweep 1.00 for optically thin cells and up to
-1.4 on the fits' grids of thick clouds (docs/multiple-scattering.md, "Energy balance").
+grid: 1 for exact transport; measured for the default sweep 1.000 for optically thin cells and
+1.07-1.16 on the fits' grids (ms_downsample 2) of the ten acceptance clouds, 1.13-1.36 on grids 4x
+coarser (docs/multiple-scattering.md, "Energy balance of the sweep").
 
 Method: the grid is padded with empty cells by its own size on every side, the orders >= 2 are
 solved at albedo 1, and one more sweep of the converged source (beam included) with the identity as

@@ -3,7 +3,8 @@
 Exact transport sends out all the power the scaled beam deposits. The sweep does so where cells are
 optically thin (a check of the measurement and of the sweep's lossless transport in empty cells);
 where they are optically thick it emits more than it deposits (the linear source across a sharp
-surface, docs/multiple-scattering.md "Energy balance"), and the excess shrinks as the cells do."""
+surface, docs/multiple-scattering.md "Energy balance of the sweep"), and the excess shrinks as the
+cells do."""
 
 import pytest
 import torch
