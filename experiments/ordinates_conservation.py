@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-from forward.sweep import _interp, _interp_transpose, _stencil_weights  # noqa: E402
+from forward.sweep import _interp, _interp_transpose, direction_groups  # noqa: E402
 
 BALANCE_CSV = ROOT / "docs" / "data" / "ordinates_conservation.csv"
 MITSUBA_CSV = ROOT / "docs" / "data" / "ordinates_conservation_mitsuba.csv"
@@ -75,37 +75,26 @@ class TrackGeometry:
     def __init__(self, sigma, spacing, dirs, interpolation="quadratic"):
         self.shape = tuple(sigma.shape)
         self.groups = []
-        h = [float(v) for v in spacing]
-        d = dirs.to(sigma.dtype)
-        axis = (d.abs() / torch.tensor(h, dtype=d.dtype, device=d.device)).argmax(-1)
-        for a in range(3):
-            for sign in (1, -1):
-                idx = torch.nonzero((axis == a) & ((d[:, a] > 0) if sign > 0 else (d[:, a] < 0))).squeeze(1)
-                if idx.numel() == 0:
-                    continue
-                others = [q for q in range(3) if q != a]
-                L = h[a] / d[idx, a].abs()
-                db, dc = (-d[idx, o] * L / h[o] for o in others)
-                W = _stencil_weights(db, interpolation)[:, :, None] * _stencil_weights(dc, interpolation)[:, None, :]
-                W_lin = _stencil_weights(db, "linear")[:, :, None] * _stencil_weights(dc, "linear")[:, None, :]
-                sig = sigma.permute(a, *others)
-                sig = sig.flip(0) if sign < 0 else sig
-                Kg = idx.numel()
-                up = _interp(sig[:, None].expand(-1, Kg, -1, -1), W_lin, None)  # foot of step j + 1, (n, Kg, b, c)
-                s_u = torch.cat([torch.zeros_like(up[:1]), up], 0)  # steps 0..n
-                s_i = torch.cat([sig[:, None], torch.zeros_like(sig[:1, None])], 0).expand_as(s_u)
-                Lh = 0.5 * L[None, :, None, None]
-                tau = Lh * (s_u + s_i)
-                e = torch.exp(-tau)
-                p1 = _phi(tau)
-                small = tau < 1e-4
-                safe = torch.where(small, torch.ones_like(tau), tau)
-                a_over = torch.where(small, 0.5 - tau / 6.0, (1.0 - p1) / safe)  # A / tau
-                b_over = torch.where(small, 0.5 - tau / 3.0, (p1 - e) / safe)  # B / tau
-                self.groups.append(dict(idx=idx, perm=[a] + others, sign=sign, W=W, W_lin=W_lin, sig=sig, L=L,
-                                        s_u=s_u, s_i=s_i, e=e, A=1.0 - p1, B=p1 - e, p1=p1, a_over=a_over,
-                                        b_over=b_over, e_u=torch.exp(-Lh * s_u), p_u=_phi(Lh * s_u),
-                                        e_d=torch.exp(-Lh * s_i), p_d=_phi(Lh * s_i)))
+        for grp in direction_groups(spacing, dirs.to(sigma.dtype), interpolation):
+            idx, sign, L, W, W_lin = grp.idx, grp.sign, grp.length, grp.W, grp.W_lin
+            sig = sigma.permute(*grp.perm)
+            sig = sig.flip(0) if sign < 0 else sig
+            Kg = idx.numel()
+            up = _interp(sig[:, None].expand(-1, Kg, -1, -1), W_lin, None)  # foot of step j + 1, (n, Kg, b, c)
+            s_u = torch.cat([torch.zeros_like(up[:1]), up], 0)  # steps 0..n
+            s_i = torch.cat([sig[:, None], torch.zeros_like(sig[:1, None])], 0).expand_as(s_u)
+            Lh = 0.5 * L[None, :, None, None]
+            tau = Lh * (s_u + s_i)
+            e = torch.exp(-tau)
+            p1 = _phi(tau)
+            small = tau < 1e-4
+            safe = torch.where(small, torch.ones_like(tau), tau)
+            a_over = torch.where(small, 0.5 - tau / 6.0, (1.0 - p1) / safe)  # A / tau
+            b_over = torch.where(small, 0.5 - tau / 3.0, (p1 - e) / safe)  # B / tau
+            self.groups.append(dict(idx=idx, perm=grp.perm, sign=sign, W=W, W_lin=W_lin, sig=sig, L=L,
+                                    s_u=s_u, s_i=s_i, e=e, A=1.0 - p1, B=p1 - e, p1=p1, a_over=a_over,
+                                    b_over=b_over, e_u=torch.exp(-Lh * s_u), p_u=_phi(Lh * s_u),
+                                    e_d=torch.exp(-Lh * s_i), p_d=_phi(Lh * s_i)))
 
 
 def track_sweep(geometry, Y, weights, source_coeff, beam, beam_phase, boundary, scheme="conservative"):

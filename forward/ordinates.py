@@ -207,6 +207,16 @@ def kept_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
     return (coeff.reshape(-1, *([1] * cos_theta.dim())) * Pl).sum(0).to(cos_theta.dtype)
 
 
+def truncated_beam_phase(dm: DeltaM, dirs: torch.Tensor, sun_direction: torch.Tensor) -> torch.Tensor:
+    """(K,) the delta-M truncated phase function p'(cos) from the sun's beam into each direction
+    (K, 3), sum_{l < n} (2 l + 1) / (4 pi) chi'_l P_l(cos); its quadrature integral is 1."""
+    L = dm.chi.shape[0] - 1
+    s = sun_direction.to(dirs.dtype) / sun_direction.to(dirs.dtype).norm()
+    Pl = legendre_polynomials(L, (dirs * -s).sum(-1))  # (L + 1, K), cos = scattering angle
+    lvec = torch.arange(L + 1, dtype=dirs.dtype, device=dirs.device)
+    return (((2 * lvec + 1) / (4 * math.pi) * dm.chi.to(dirs.dtype))[:, None] * Pl).sum(0)
+
+
 # ---------------------------------------------------------------------------------------------
 # the multiple-scattering source
 
@@ -233,7 +243,8 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
             (the sun's aureole, the horizon) enters with its cell's energy, not a point sample's.
         tol: GMRES's relative tolerance, tightened where a column is optically thick
             (``thick_column_tolerance``; info: ``tol_requested``, ``tol`` used).
-        interpolation: of the upwind plane in the sweep, "quadratic" or "linear" (``_stencil_weights``).
+        interpolation: of the upwind plane in the sweep, "quadratic" or "linear"
+            (``forward.sweep._stencil_weights``).
     Returns:
         coefficients (C, M, nx, ny, nz) of the orders >= 2 source function (C = 1 for the sun per unit
         irradiance, J for the sky; with both, C = 1 + J: the sun's channel first, then the sky's,
@@ -272,11 +283,7 @@ def ordinates_source(sigma: torch.Tensor, spacing, albedo, medium, scaled_sun_tr
     beam_phase: torch.Tensor | None = None
     if scaled_sun_transmittance is not None:
         assert sun_direction is not None, "a sun beam needs sun_direction"
-        s = sun_direction.to(dtype) / sun_direction.to(dtype).norm()
-        cos = (dirs * -s).sum(-1)  # scattering angle from the sun's beam into each direction
-        Pl = legendre_polynomials(L, cos)  # (L + 1, K)
-        lvec = torch.arange(L + 1, dtype=dtype, device=device)
-        beam_phase = (((2 * lvec + 1) / (4 * math.pi) * chi_s)[:, None] * Pl).sum(0)  # truncated p'
+        beam_phase = truncated_beam_phase(dm, dirs, sun_direction)
         beam = (albedo_s * scaled_sun_transmittance.to(dtype))[None]
     if bc is not None and beam is not None:  # solved together: the sun's channel first, then the sky's
         beam = torch.cat([beam, beam.new_zeros((bc.shape[0],) + beam.shape[1:])], 0)

@@ -8,17 +8,18 @@ depth, counts the source of the cell upwind of a sharp surface (where the beam i
 against the extinction of the cell downwind of it, and so emits more than the cell deposited where
 cells are optically thick. ``energy_balance`` measures the ratio outgoing / deposited on a given
 grid: 1 for exact transport; measured for the default sweep 1.000 for optically thin cells and
-1.07-1.16 on the fits' grids (ms_downsample 2) of the ten acceptance clouds, 1.13-1.36 on grids 4x
-coarser (docs/multiple-scattering.md, "Energy balance of the sweep").
+1.07-1.16 on the fits' grids (ms_downsample 2) of the ten acceptance clouds, 1.13-1.36 at
+ms_downsample 4 (docs/multiple-scattering.md, "Energy balance of the sweep").
 
-Method: the grid is padded with empty cells by its own size on every side, the orders >= 2 are
-solved at albedo 1, and one more sweep of the converged source (beam included) with the identity as
-"harmonics" gives each direction's radiance in every cell. Every direction is swept along its
-dominant axis and moves at most one cell sideways per plane, so nothing that leaves the cloud
-reaches the padded grid's sides before the plane of the unpadded grid's downwind face: the whole
-padded plane there carries all the power emitted in that direction, outgoing = sum over directions
-of weight x |Omega_a| x cell face area x the plane's summed radiance. (The sweep moves the
-radiance in empty cells without loss: its stencils' weights sum to 1.)
+Method: the grid is padded with P = (its largest dimension + 1) empty cells on every side, the
+orders >= 2 are solved at albedo 1, and one more sweep of the converged source (beam included) with
+the identity as "harmonics" gives each direction's radiance in every cell. Every direction is swept
+along its dominant axis (``forward.sweep.dominant_axes``) and its stencil reaches at most one cell
+sideways per plane, so in the P + 1 planes from the unpadded grid's first plane to the first empty
+plane past its last nothing reaches the padded grid's sides: that plane carries all the power
+emitted in the direction (the step into it included), outgoing = sum over directions of weight x
+|Omega_a| x cell face area x the plane's summed radiance. (The sweep moves radiance through empty
+cells without loss: its stencils' weights sum to 1.)
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import math
 
 import torch
 import torch.nn.functional as F
+
+from forward.sweep import dominant_axes
 
 
 def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittance: torch.Tensor,
@@ -44,14 +47,15 @@ def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittanc
         dict: ``ratio`` (outgoing / deposited; 1 = conservative), ``outgoing``, ``deposited``
         (km^2 per unit irradiance), ``max_cell_scaled_tau`` (the largest delta-M scaled optical
         depth of a cell along its longest edge), ``gmres_iterations``. Float64 throughout; memory
-        and time of a solve on 27x the cells.
+        and time of a solve on the padded grid, (3 x largest dimension + 2)^3 cells.
     """
     import forward.ordinates as o  # module attributes, so that an experiment may swap the sweep
 
     D = torch.float64
     sun = sun_direction.to(D) / sun_direction.to(D).norm()
-    nx, ny, nz = sigma.shape
-    pad = (nz, nz, ny, ny, nx, nx)
+    shape = tuple(sigma.shape)
+    P = max(shape) + 1  # empty cells on every side: more than the planes from the grid's first to past its last
+    pad = (P, P, P, P, P, P)
     sig = F.pad(sigma.detach().to(D), pad)
     beam = F.pad(scaled_sun_transmittance.detach().to(D), pad, value=1.0)
     h = [float(v) for v in spacing]
@@ -61,9 +65,7 @@ def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittanc
     dm = o.delta_m_scaling(medium, one, n)
     dirs, w = o.quadrature(n, dtype=D)
     K = dirs.shape[0]
-    lvec = torch.arange(n, dtype=D)
-    beam_phase = (((2 * lvec + 1) / (4 * math.pi) * dm.chi)[:, None]
-                  * o.legendre_polynomials(n - 1, (dirs * -sun).sum(-1))).sum(0)
+    beam_phase = o.truncated_beam_phase(dm, dirs, sun)
     source = (torch.einsum("mxyz,km->kxyz", coeff[0], o.real_spherical_harmonics(n - 1, dirs))
               + dm.albedo * beam[None] * beam_phase[:, None, None, None])
     sig_s = dm.factor * sig
@@ -71,11 +73,10 @@ def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittanc
     radiance = o.sweep(geometry, torch.eye(K, dtype=D), torch.ones(K, dtype=D), source[None], None, None, None)[0]
     outgoing = 0.0
     volume = math.prod(h)
-    shape = (nx, ny, nz)
-    axis = (dirs.abs() / torch.tensor(h, dtype=D)).argmax(-1)
-    for k in range(K):  # each direction's plane flux at the unpadded grid's downwind face
+    axis = dominant_axes(h, dirs)
+    for k in range(K):  # each direction's plane flux in the first empty plane past the unpadded grid
         a = int(axis[k])
-        plane = radiance[k].select(a, 2 * shape[a] - 1 if float(dirs[k, a]) > 0 else shape[a])
+        plane = radiance[k].select(a, P + shape[a] if float(dirs[k, a]) > 0 else P - 1)
         outgoing += float(plane.sum()) * abs(float(dirs[k, a])) * volume / h[a] * float(w[k])
     deposited = float((sig_s * beam).sum()) * volume
     return dict(ratio=outgoing / deposited if deposited > 0 else float("nan"), outgoing=outgoing, deposited=deposited,

@@ -9,7 +9,7 @@ share the operator), M spherical harmonics.
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -48,6 +48,51 @@ def _interp(x: torch.Tensor, W: torch.Tensor, pad_value: torch.Tensor | None) ->
     return F.conv2d(xp, W[:, None].to(xp.dtype), groups=K)
 
 
+def dominant_axes(spacing, dirs: torch.Tensor) -> torch.Tensor:
+    """(K,) the axis each direction (K, 3) is swept along: the one it crosses most cells of per unit
+    length, argmax |d_a| / h_a, so that it moves at most one cell sideways per plane."""
+    h = torch.tensor([float(v) for v in spacing], dtype=dirs.dtype, device=dirs.device)
+    return (dirs.abs() / h).argmax(-1)
+
+
+class DirectionGroup(NamedTuple):
+    """The directions swept along one axis in one sense: ``idx`` (Kg,) their indices, ``axis`` and
+    ``sign``, ``perm`` = [axis, the other two], ``length`` (Kg,) km along each characteristic between
+    two planes, and the 3 x 3 weights (Kg, 3, 3) of its foot on the upwind plane read with the chosen
+    ``interpolation`` (``W``, for the radiance and the source) and bilinearly (``W_lin``, positive:
+    for the extinction)."""
+
+    idx: torch.Tensor
+    axis: int
+    sign: int
+    perm: list[int]
+    length: torch.Tensor
+    W: torch.Tensor
+    W_lin: torch.Tensor
+
+
+def direction_groups(spacing, dirs: torch.Tensor, interpolation: str = "quadratic") -> list[DirectionGroup]:
+    """The directions (K, 3) grouped by dominant axis (``dominant_axes``) and sense, each with its
+    characteristics' length and foot stencils (``DirectionGroup``)."""
+    h = [float(v) for v in spacing]
+    axis = dominant_axes(h, dirs)
+    groups = []
+    for a in range(3):
+        for sign in (1, -1):
+            idx = torch.nonzero((axis == a) & ((dirs[:, a] > 0) if sign > 0 else (dirs[:, a] < 0))).squeeze(1)
+            if idx.numel() == 0:
+                continue
+            others = [q for q in range(3) if q != a]
+            Dg = dirs[idx]
+            L = h[a] / Dg[:, a].abs()  # km along the characteristic between two planes
+            db = -Dg[:, others[0]] * L / h[others[0]]
+            dc = -Dg[:, others[1]] * L / h[others[1]]
+            W = _stencil_weights(db, interpolation)[:, :, None] * _stencil_weights(dc, interpolation)[:, None, :]
+            W_lin = _stencil_weights(db, "linear")[:, :, None] * _stencil_weights(dc, "linear")[:, None, :]
+            groups.append(DirectionGroup(idx, a, sign, [a] + others, L, W, W_lin))
+    return groups
+
+
 class SweepGeometry:
     """Everything about a sweep that depends on the grid, the extinction and the directions but not
     on the source: per direction group (dominant axis, sign) the stencil weights and, per cell, the
@@ -58,39 +103,24 @@ class SweepGeometry:
     def __init__(self, sigma: torch.Tensor, spacing, dirs: torch.Tensor, interpolation: str = "quadratic"):
         self.shape = tuple(sigma.shape)
         self.groups: list[dict[str, Any]] = []
-        h = [float(v) for v in spacing]
-        d = dirs.to(sigma.dtype)
-        scaled = d.abs() / torch.tensor(h, dtype=d.dtype, device=d.device)
-        axis = scaled.argmax(-1)
-        for a in range(3):
-            for sign in (1, -1):
-                idx = torch.nonzero((axis == a) & ((d[:, a] > 0) if sign > 0 else (d[:, a] < 0))).squeeze(1)
-                if idx.numel() == 0:
-                    continue
-                others = [q for q in range(3) if q != a]
-                Dg = d[idx]
-                L = h[a] / Dg[:, a].abs()  # km along the characteristic between two planes
-                db = -Dg[:, others[0]] * L / h[others[0]]
-                dc = -Dg[:, others[1]] * L / h[others[1]]
-                # the radiance and the source at the characteristic's foot: ``interpolation``; the
-                # extinction there bilinearly (positive, so that the attenuation stays <= 1)
-                W = _stencil_weights(db, interpolation)[:, :, None] * _stencil_weights(dc, interpolation)[:, None, :]
-                W_lin = _stencil_weights(db, "linear")[:, :, None] * _stencil_weights(dc, "linear")[:, None, :]
-                perm = [a] + others
-                sig = sigma.permute(*perm)  # (n, nb, nc)
-                if sign < 0:
-                    sig = sig.flip(0)
-                prev = torch.cat([torch.zeros_like(sig[:1]), sig[:-1]], 0)  # plane upstream, 0 outside
-                sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W_lin, None)  # (n, Kg, nb, nc)
-                dtau = L[None, :, None, None] * 0.5 * (sig[:, None] + sig_up)
-                e = torch.exp(-dtau)
-                small = dtau < 1e-6
-                safe = torch.where(small, torch.ones_like(dtau), dtau)
-                phi1 = torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
-                A, B = 1.0 - phi1, phi1 - e
-                if sign < 0:  # back to storage order: the sweep indexes planes directly
-                    e, A, B = e.flip(0), A.flip(0), B.flip(0)
-                self.groups.append(dict(idx=idx, perm=perm, sign=sign, W=W, e=e, A=A, B=B))
+        for grp in direction_groups(spacing, dirs.to(sigma.dtype), interpolation):
+            idx, sign, perm, L, W, W_lin = grp.idx, grp.sign, grp.perm, grp.length, grp.W, grp.W_lin
+            # the radiance and the source at the characteristic's foot: ``interpolation``; the
+            # extinction there bilinearly (positive, so that the attenuation stays <= 1)
+            sig = sigma.permute(*perm)  # (n, nb, nc)
+            if sign < 0:
+                sig = sig.flip(0)
+            prev = torch.cat([torch.zeros_like(sig[:1]), sig[:-1]], 0)  # plane upstream, 0 outside
+            sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W_lin, None)  # (n, Kg, nb, nc)
+            dtau = L[None, :, None, None] * 0.5 * (sig[:, None] + sig_up)
+            e = torch.exp(-dtau)
+            small = dtau < 1e-6
+            safe = torch.where(small, torch.ones_like(dtau), dtau)
+            phi1 = torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
+            A, B = 1.0 - phi1, phi1 - e
+            if sign < 0:  # back to storage order: the sweep indexes planes directly
+                e, A, B = e.flip(0), A.flip(0), B.flip(0)
+            self.groups.append(dict(idx=idx, perm=perm, sign=sign, W=W, e=e, A=A, B=B))
 
 
 def sweep(geometry: SweepGeometry, Y: torch.Tensor, weights: torch.Tensor, source_coeff: torch.Tensor | None,

@@ -44,3 +44,18 @@ def test_optically_thick_cells_create_light_and_finer_cells_less():
     assert coarse["max_cell_scaled_tau"] > 3.0
     assert coarse["ratio"] > 1.1  # measured 1.167: the sweep emits more than the beam deposited
     assert 1.0 < fine["ratio"] < 1.0 + 0.4 * (coarse["ratio"] - 1.0)  # measured 1.041
+
+
+@pytest.mark.parametrize("shape", [(12, 3, 3), (5, 5, 5)])
+def test_a_cloud_filling_its_grid_is_measured_whole(shape):
+    """Cells with extinction on the grid's own faces (their last half-step emits past the face) and an
+    elongated grid (lateral spread over 12 planes): an optically thin uniform block filling its grid
+    conserves (measured 1.0006 for both; a first version, which read the last plane inside the grid
+    and padded each axis by its own size, measured 0.90 for the cube and 0.83 for the long grid)."""
+    spec = GridSpec((0.0, 0.0, 0.0), tuple(0.1 * s for s in shape), shape)
+    ext = torch.full(shape, 0.05, dtype=D)
+    sun = torch.tensor([0.3, -0.5, 0.8], dtype=D)
+    sun = sun / sun.norm()
+    medium = Medium(torch.tensor(1.0, dtype=D), 1.0, 0.85, "henyey_greenstein", 0.0)
+    beam = torch.exp(-delta_m_scaling(medium, 1.0, 4).factor * optical_depth_towards(ext, spec, sun))
+    assert energy_balance(ext, spec.spacing, medium, beam, sun, n=4)["ratio"] == pytest.approx(1.0, abs=2e-3)
