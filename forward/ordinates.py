@@ -29,6 +29,12 @@ extinction sigma' (the TMS idea: single scattering is the renderer's exact first
 phase function; only orders >= 2 come from the scaled solve). Cost per sweep: O(K voxels (L+1)^2);
 memory: O(K voxels) for the per-direction attenuation factors plus O(restart x (L+1)^2 voxels) for
 GMRES.
+
+Energy: the sweep scatters the radiance at the cells' centres and takes the source linear between
+them, so it is not conservative where cells are optically thick: at albedo 1 it emits 7-16 % more
+than the beam deposits on the fits' grids of the acceptance clouds (``forward.ordinates_balance``;
+docs/multiple-scattering.md, "Energy balance of the sweep", where a conservative variant is
+measured further from Mitsuba on the three-view targets at the fits' grid).
 """
 
 from __future__ import annotations
