@@ -6,7 +6,8 @@ multiple-scattering grid (forward/ordinates_balance.py): exact transport sends o
 (delta-M scaled) beam deposits; the ratio outgoing / deposited measures what the discrete sweep
 creates (> 1) or loses (< 1). Clouds: the ten acceptance
 clouds (experiments/acceptance_targets.py, rebuilt from their seeds: no Mitsuba needed), their
-extinction also scaled by 0.05 (thin clouds), on the default grid (ms_downsample 2) and 4x coarser, n = 4, GMRES tolerance 1e-8.
+extinction also scaled by 0.05 (thin clouds), on the default grid (ms_downsample 2) and one 2x coarser
+(ms_downsample 4), n = 4, GMRES tolerance 1e-8.
 
 ``mitsuba``: the six three-view Mitsuba targets of experiments/fit_multiview_g.py (out/multiview_g,
 needs them), their true cloud rendered with each sweep at ms_downsample 2, 1 and on the density
@@ -49,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-from forward.sweep import _interp, _interp_transpose, direction_groups  # noqa: E402
+from forward.sweep import _interp, _interp_transpose, direction_groups, relative_attenuation  # noqa: E402
 
 BALANCE_CSV = ROOT / "docs" / "data" / "ordinates_conservation.csv"
 MITSUBA_CSV = ROOT / "docs" / "data" / "ordinates_conservation_mitsuba.csv"
@@ -58,13 +59,6 @@ SCHEMES = ("linear_source", "track_moments", "conservative")
 
 # ---------------------------------------------------------------------------------------------
 # the two alternative sweeps (same interface as forward.sweep.SweepGeometry / sweep)
-
-
-def _phi(tau):
-    """(1 - exp(-tau)) / tau, safe at 0."""
-    small = tau < 1e-4
-    safe = torch.where(small, torch.ones_like(tau), tau)
-    return torch.where(small, 1.0 - 0.5 * tau + tau * tau / 6.0, -torch.expm1(-safe) / safe)
 
 
 class TrackGeometry:
@@ -86,15 +80,15 @@ class TrackGeometry:
             Lh = 0.5 * L[None, :, None, None]
             tau = Lh * (s_u + s_i)
             e = torch.exp(-tau)
-            p1 = _phi(tau)
+            p1 = relative_attenuation(tau)
             small = tau < 1e-4
             safe = torch.where(small, torch.ones_like(tau), tau)
             a_over = torch.where(small, 0.5 - tau / 6.0, (1.0 - p1) / safe)  # A / tau
             b_over = torch.where(small, 0.5 - tau / 3.0, (p1 - e) / safe)  # B / tau
             self.groups.append(dict(idx=idx, perm=grp.perm, sign=sign, W=W, W_lin=W_lin, sig=sig, L=L,
                                     s_u=s_u, s_i=s_i, e=e, A=1.0 - p1, B=p1 - e, p1=p1, a_over=a_over,
-                                    b_over=b_over, e_u=torch.exp(-Lh * s_u), p_u=_phi(Lh * s_u),
-                                    e_d=torch.exp(-Lh * s_i), p_d=_phi(Lh * s_i)))
+                                    b_over=b_over, e_u=torch.exp(-Lh * s_u), p_u=relative_attenuation(Lh * s_u),
+                                    e_d=torch.exp(-Lh * s_i), p_d=relative_attenuation(Lh * s_i)))
 
 
 def track_sweep(geometry, Y, weights, source_coeff, beam, beam_phase, boundary, scheme="conservative"):
@@ -278,7 +272,7 @@ def summary() -> None:
     print()
     print("| scheme, grid | " + " | ".join(f"seed {s}" for s in seeds) + " | mean |")
     print("|---|" + "---|" * (len(seeds) + 1))
-    floors = {s: statistics.mean(float(r[f"{v}_floor_4x4"]) for v in views) for r in rows for s in [r["seed"]]}
+    floors = {r["seed"]: statistics.mean(float(r[f"{v}_floor_4x4"]) for v in views) for r in rows}
     print("| Mitsuba's own noise floor | " + " | ".join(f"{100 * floors[s]:.1f}" for s in seeds)
           + f" | {100 * statistics.mean(floors.values()):.1f} |")
     for scheme in SCHEMES:

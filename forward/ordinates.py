@@ -202,25 +202,28 @@ def delta_m_scaling(medium, albedo, n: int, dtype=torch.float64, device=None) ->
     return DeltaM(factor, (1 - f) * albedo / factor, chi_s, f)
 
 
-def kept_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
-    """The part of the phase function that the delta-M scaled problem keeps, (1 - f) p'(cos) =
-    sum_{l < n} (2 l + 1) / (4 pi) (chi_l - f) P_l(cos) (sr^-1, same shape as ``cos_theta``); the
-    rest, p - (1 - f) p', is the forward peak that the scaling moves into the unscattered beam."""
+def truncated_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
+    """The delta-M truncated phase function p'(cos) = sum_{l < n} (2 l + 1) / (4 pi) chi'_l P_l(cos)
+    (sr^-1, same shape and dtype as ``cos_theta``), normalised to 1 over the sphere."""
     L = dm.chi.shape[0] - 1
     lvec = torch.arange(L + 1, dtype=dm.chi.dtype, device=dm.chi.device)
-    coeff = (2 * lvec + 1) / (4 * math.pi) * (1 - dm.f) * dm.chi  # (L + 1,)
+    coeff = (2 * lvec + 1) / (4 * math.pi) * dm.chi  # (L + 1,)
     Pl = legendre_polynomials(L, cos_theta.to(dm.chi.dtype))  # (L + 1, ...)
     return (coeff.reshape(-1, *([1] * cos_theta.dim())) * Pl).sum(0).to(cos_theta.dtype)
 
 
+def kept_phase(dm: DeltaM, cos_theta: torch.Tensor) -> torch.Tensor:
+    """The part of the phase function that the delta-M scaled problem keeps, (1 - f) p'(cos) =
+    sum_{l < n} (2 l + 1) / (4 pi) (chi_l - f) P_l(cos) (sr^-1, same shape as ``cos_theta``); the
+    rest, p - (1 - f) p', is the forward peak that the scaling moves into the unscattered beam."""
+    return ((1 - dm.f) * truncated_phase(dm, cos_theta)).to(cos_theta.dtype)
+
+
 def truncated_beam_phase(dm: DeltaM, dirs: torch.Tensor, sun_direction: torch.Tensor) -> torch.Tensor:
-    """(K,) the delta-M truncated phase function p'(cos) from the sun's beam into each direction
-    (K, 3), sum_{l < n} (2 l + 1) / (4 pi) chi'_l P_l(cos); its quadrature integral is 1."""
-    L = dm.chi.shape[0] - 1
+    """(K,) ``truncated_phase`` from the sun's beam into each direction (K, 3) (``sun_direction``
+    points towards the sun, the beam travels along its opposite); its quadrature integral is 1."""
     s = sun_direction.to(dirs.dtype) / sun_direction.to(dirs.dtype).norm()
-    Pl = legendre_polynomials(L, (dirs * -s).sum(-1))  # (L + 1, K), cos = scattering angle
-    lvec = torch.arange(L + 1, dtype=dirs.dtype, device=dirs.device)
-    return (((2 * lvec + 1) / (4 * math.pi) * dm.chi.to(dirs.dtype))[:, None] * Pl).sum(0)
+    return truncated_phase(dm, (dirs * -s).sum(-1))
 
 
 # ---------------------------------------------------------------------------------------------

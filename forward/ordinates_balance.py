@@ -47,7 +47,9 @@ def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittanc
         dict: ``ratio`` (outgoing / deposited; 1 = conservative), ``outgoing``, ``deposited``
         (km^2 per unit irradiance), ``max_cell_scaled_tau`` (the largest delta-M scaled optical
         depth of a cell along its longest edge), ``gmres_iterations``. Float64 throughout; memory
-        and time of a solve on the padded grid, (3 x largest dimension + 2)^3 cells.
+        and time of a solve on the padded grid, each dimension + 2 (largest + 1) cells.
+    Raises:
+        ValueError: nothing is deposited (no extinction where the beam reaches).
     """
     import forward.ordinates as o  # module attributes, so that an experiment may swap the sweep
 
@@ -60,24 +62,27 @@ def energy_balance(sigma: torch.Tensor, spacing, medium, scaled_sun_transmittanc
     beam = F.pad(scaled_sun_transmittance.detach().to(D), pad, value=1.0)
     h = [float(v) for v in spacing]
     one = torch.tensor(1.0, dtype=D)
+    dm = o.delta_m_scaling(medium, one, n)
+    sig_s = dm.factor * sig
+    volume = math.prod(h)
+    deposited = float((sig_s * beam).sum()) * volume
+    if not deposited > 0.0:
+        raise ValueError(f"energy_balance: the beam deposits no power in this grid (deposited {deposited}); "
+                         "give it a cloud (positive extinction)")
     coeff, info = o.ordinates_source(sig, h, one, medium, beam, sun, n=n, tol=tol, max_iter=5000,
                                      interpolation=interpolation)
-    dm = o.delta_m_scaling(medium, one, n)
     dirs, w = o.quadrature(n, dtype=D)
     K = dirs.shape[0]
     beam_phase = o.truncated_beam_phase(dm, dirs, sun)
     source = (torch.einsum("mxyz,km->kxyz", coeff[0], o.real_spherical_harmonics(n - 1, dirs))
               + dm.albedo * beam[None] * beam_phase[:, None, None, None])
-    sig_s = dm.factor * sig
     geometry = o.SweepGeometry(sig_s, h, dirs, interpolation)
     radiance = o.sweep(geometry, torch.eye(K, dtype=D), torch.ones(K, dtype=D), source[None], None, None, None)[0]
     outgoing = 0.0
-    volume = math.prod(h)
     axis = dominant_axes(h, dirs)
     for k in range(K):  # each direction's plane flux in the first empty plane past the unpadded grid
         a = int(axis[k])
         plane = radiance[k].select(a, P + shape[a] if float(dirs[k, a]) > 0 else P - 1)
         outgoing += float(plane.sum()) * abs(float(dirs[k, a])) * volume / h[a] * float(w[k])
-    deposited = float((sig_s * beam).sum()) * volume
-    return dict(ratio=outgoing / deposited if deposited > 0 else float("nan"), outgoing=outgoing, deposited=deposited,
+    return dict(ratio=outgoing / deposited, outgoing=outgoing, deposited=deposited,
                 max_cell_scaled_tau=float(sig_s.max()) * max(h), gmres_iterations=info.get("iterations"))

@@ -48,6 +48,14 @@ def _interp(x: torch.Tensor, W: torch.Tensor, pad_value: torch.Tensor | None) ->
     return F.conv2d(xp, W[:, None].to(xp.dtype), groups=K)
 
 
+def relative_attenuation(dtau: torch.Tensor) -> torch.Tensor:
+    """(1 - exp(-dtau)) / dtau, the mean attenuation over a segment of optical depth dtau (1 - dtau / 2
+    below 1e-6, so that the value and its gradient stay finite at 0)."""
+    small = dtau < 1e-6
+    safe = torch.where(small, torch.ones_like(dtau), dtau)
+    return torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
+
+
 def dominant_axes(spacing, dirs: torch.Tensor) -> torch.Tensor:
     """(K,) the axis each direction (K, 3) is swept along: the one it crosses most cells of per unit
     length, argmax |d_a| / h_a, so that it moves at most one cell sideways per plane."""
@@ -114,9 +122,7 @@ class SweepGeometry:
             sig_up = _interp(prev[:, None].expand(-1, len(idx), -1, -1), W_lin, None)  # (n, Kg, nb, nc)
             dtau = L[None, :, None, None] * 0.5 * (sig[:, None] + sig_up)
             e = torch.exp(-dtau)
-            small = dtau < 1e-6
-            safe = torch.where(small, torch.ones_like(dtau), dtau)
-            phi1 = torch.where(small, 1.0 - 0.5 * dtau, -torch.expm1(-safe) / safe)
+            phi1 = relative_attenuation(dtau)
             A, B = 1.0 - phi1, phi1 - e
             if sign < 0:  # back to storage order: the sweep indexes planes directly
                 e, A, B = e.flip(0), A.flip(0), B.flip(0)

@@ -59,3 +59,11 @@ def test_a_cloud_filling_its_grid_is_measured_whole(shape):
     medium = Medium(torch.tensor(1.0, dtype=D), 1.0, 0.85, "henyey_greenstein", 0.0)
     beam = torch.exp(-delta_m_scaling(medium, 1.0, 4).factor * optical_depth_towards(ext, spec, sun))
     assert energy_balance(ext, spec.spacing, medium, beam, sun, n=4)["ratio"] == pytest.approx(1.0, abs=2e-3)
+
+
+def test_an_empty_grid_is_refused_not_a_nan():
+    spec = GridSpec((0.0, 0.0, 0.0), (0.4, 0.4, 0.4), (4, 4, 4))
+    medium = Medium(torch.tensor(1.0, dtype=D), 1.0, 0.85, "henyey_greenstein", 0.0)
+    sun = torch.tensor([0.0, 0.0, 1.0], dtype=D)
+    with pytest.raises(ValueError, match="deposits no power"):
+        energy_balance(torch.zeros(4, 4, 4, dtype=D), spec.spacing, medium, torch.ones(4, 4, 4, dtype=D), sun)
