@@ -157,7 +157,8 @@ def test_two_views_fit_recovers_the_density_better_than_one():
     """A cloud of two balls side by side along view 0's line of sight: view 0 sees them as one
     silhouette, a second view at 90 deg separates them. Same model as the targets (a consistency
     check of the summed objective and of growing balls on the worst-fitted view, not an accuracy
-    claim). Measured: 52 % density rel RMSE with view 0 alone, 21 % with both (76 % and 20 % from
+    claim). Measured: 52 % density rel RMSE with view 0 alone, 20 % with both, from the visual hull's start
+    or from view 0's disc packing alike (76 % and 20 % from
     the alpha's density x 1; x 3, the default start, lands view 0 alone in a better optimum)."""
     sd = random_cloud_scene(0, n_balls=1, size=32, resolution=20)
     sd["density"]["metaballs"] = [dict(centre=[0.0, -0.35, 1.55], radius=0.4, density=0.5),
@@ -204,6 +205,8 @@ def test_a_three_view_fit_reports_its_last_stage_model():
     assert r3.status.name == "max_iterations"
     assert r3.info["final_model"] == dict(multiple_scattering="discrete_ordinates", ordinates_n=4,
                                           ordinates_interpolation="quadratic", ms_downsample=2, sky_elements=6)
+    vis = r3.info["visibility"]  # how much of the fitted cloud the three views see (cloudfit.fit.visibility)
+    assert vis["views"] == 3 and 0.0 <= vis["hidden_fraction"] <= 1.0 and vis["max_view_optical_depth"] > 0.0
     single = fit(views, opts.replace(model="single"), progress=False)
     assert single.info["final_model"] == dict(multiple_scattering="none", ordinates_n=None, ordinates_interpolation=None,
                                               ms_downsample=2, sky_elements=0)

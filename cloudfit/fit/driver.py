@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cloudfit.fit.evaluate import final_uncertainties, image_metrics, texture_stage
+from cloudfit.fit.evaluate import final_uncertainties, image_metrics, texture_stage, visibility_info
 from cloudfit.fit.g_hold import GHold
 from cloudfit.fit.options import FitOptions
 from cloudfit.fit.result import FitResult, FitStatus
@@ -145,7 +145,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
 
     def fresh_start(scale: float):
         """The initial state (from the target alone, deterministic), its balls' densities x ``scale``."""
-        st, discs_, init_info_ = initial_state(target, model, base, options)
+        st, discs_, init_info_ = initial_state(target, model, base, options, list(zip(targets, models, strict=True)))
         st = dataclasses.replace(st, densities=st.densities * float(scale))
         st = _exposure_init(st, model, target, levels_data, free)
         if elevation_min > -89.5:  # the sun above the horizon: start inside the bound
@@ -177,8 +177,9 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
         init_info["priors"] = [p.to_json() for p in priors]
         info.update(init_info)
         structure.append(dict(stage=-1, action="init", balls=state.num_balls,
-                              criterion="disc packing of the cloud mask's distance transform to "
-                                        f"{options.init_coverage:.0%} coverage"))
+                              criterion=("sphere packing of the views' visual hull" if "balls" in init_info.get("hull", {})
+                                         else "disc packing of the cloud mask's distance transform")
+                              + f" to {options.init_coverage:.0%} coverage"))
         if state.num_balls == 0:
             res = FitResult(FitStatus.no_cloud, FitStatus.no_cloud.message + " (no disc of the minimum radius fits)",
                             options.solver, info=info)
@@ -516,6 +517,7 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     fit_img, fit_alpha = view_images[0]
     valid = target.weight > 0
     metrics, view_metrics = image_metrics(targets, view_images, info)  # multi-view: the worst view's, and each
+    info["visibility"] = visibility_info(state, models)
     if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
             and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
         message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"

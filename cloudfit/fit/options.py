@@ -79,6 +79,10 @@ class FitOptions(Schema):
         "[1, 3] chose x 3 on 2 of 8 and left it at 38 %), see docs/fitting.md"), min_length=1, max_length=6)
     init_coverage: float = key(0.97, "initial packing stops at this fraction of cloud pixels covered", ge=0.0, le=1.0)
     min_radius_px: float = key(1.5, "smallest initial ball radius in pixels", unit="px", ge=0.0)
+    init_views: Literal["auto", "hull", "first"] = key("auto", (
+        "initial balls with several views: hull = a sphere packing of the views' visual hull (cloudfit.fit.hull_init; "
+        "the amount of cloud of view 0's disc packing), first = view 0's disc packing at one depth (a flat sheet facing "
+        "view 0); auto = hull with two or more views"))
     model: Literal["full", "single", "scene"] = key("full", (
         "forward model of the fit: full = orders >= 2 by ms_method and sky light on the cloud from sky_elements elements (the "
         "default); single = single scattering only (fast preview, biased: the missing orders are absorbed into g); scene = the "

@@ -230,17 +230,27 @@ def build_model(target: Target, options: FitOptions):
     return model, base, free
 
 
-def initial_state(target: Target, model, base, options: FitOptions):
+def initial_state(target: Target, model, base, options: FitOptions, views: list | None = None):
     """Initial balls (from the cloud mask) and, when exposure is free, the exposure that best matches
-    the cloud pixels' brightness. Returns (state, discs, info)."""
+    the cloud pixels' brightness. ``views``: (target, model) of every view, view 0 first, when there
+    are several (``options.init_views`` then picks the visual hull's start). Returns (state, discs, info)."""
     from cloudfit.fit.init import camera_depth, initial_balls
 
     depth = options.depth_km or (camera_depth(model.camera) if target.kind == "render" or target.scene_cfg is not None
                                  else options.photo_distance_km)
     c, r, d, discs = initial_balls(target.cloud, model.camera, depth, float(base.extinction_scale), target.alpha,
                                    options.max_balls_for(target.kind), options.init_coverage, options.min_radius_px)
+    info: dict = dict(depth_km=depth, initial_balls=len(discs))
+    if views is not None and len(views) > 1 and options.init_views != "first" and len(discs) > 0:
+        from cloudfit.fit.hull_init import hull_balls
+
+        ch, rh, dh, hinfo = hull_balls([m.camera for _, m in views], [t.cloud for t, _ in views], (c, r, d),
+                                       max_balls=options.max_balls_for(target.kind), coverage=options.init_coverage)
+        info["hull"] = hinfo
+        if ch.shape[0] > 0:
+            c, r, d = ch, rh, dh
+            info["initial_balls"] = int(ch.shape[0])
     state = base.with_balls(c, r, d)
-    info = dict(depth_km=depth, initial_balls=len(discs))
     return state, discs, info
 
 
