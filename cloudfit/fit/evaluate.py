@@ -34,6 +34,29 @@ def image_metrics(targets, images, info) -> tuple[dict, list]:
     return metrics, per_view
 
 
+def visibility_info(state, models, tau_max: float = 5.0) -> dict:
+    """How much of the fitted cloud the views see (``cloudfit.fit.visibility``): the fraction of its
+    integrated extinction deeper than optical depth ``tau_max`` from every view's camera, in the fitted
+    field on the model's grid, with a statement when that part is large."""
+    from cloudfit.fit.visibility import hidden_fraction, view_optical_depth
+
+    if state is None or state.num_balls == 0:
+        return {}
+    with torch.no_grad():
+        grid = models[0].density_grid(state)
+        ext = grid.values.detach().double() * float(state.extinction_scale)
+        tau = view_optical_depth(ext, grid.spec, [m.camera for m in models])
+    inside = ext > 0
+    frac = hidden_fraction(ext, tau, tau_max)
+    out: dict = dict(tau_max=float(tau_max), hidden_fraction=frac, views=len(models),
+               max_view_optical_depth=float(tau[inside].max()) if bool(inside.any()) else 0.0)
+    if frac >= 0.1:
+        out["statement"] = (f"{frac:.0%} of the fitted cloud's extinction lies deeper than optical depth {tau_max:g} "
+                            f"from every view: the images see it only through the diffuse light, and its density "
+                            f"there is hardly determined by them (it follows the balls' shape fitted to the rest)")
+    return out
+
+
 def texture_stage(state, final_obj, targets, options, metrics, view_metrics, info, outdir, fp, resume):
     """The voxel texture round (``cloudfit.fit.texture``) after the fit: its images become the fit's
     images and metrics; the metaball model's metrics move to ``metrics["metaball"]``, the round's log to

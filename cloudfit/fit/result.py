@@ -112,4 +112,7 @@ class FitResult:
                 else f" (information fraction {frac:.2f})"))
         for k, c in meta.get("correlations", {}).items():
             lines.append(f"correlation {k}: {c:+.2f}")
+        vis = self.info.get("visibility", {})
+        if "statement" in vis:
+            lines.append(f"cloud interior: {vis['statement']}")
         return "\n".join(lines)
