@@ -21,10 +21,15 @@ of extinction x density on one 64^3 grid around both clouds (voxels where either
 
     python experiments/fit_tomography.py render [seeds] [size] [spp_per_half]
     python experiments/fit_tomography.py fit [seeds] [views] [iters]     # e.g. fit 0 1,3,5 60,80,30
-    python experiments/fit_tomography.py voxels [seeds] [views] [iters] [resolution] [ms_method] [smooth_weight] [optimizer] [lr]
+    python experiments/fit_tomography.py voxels|voxels_thin [seeds] [views] [iters] [resolution] [ms_method]
+                            [smooth_weight] [optimizer] [lr] [sub=NAME]
     python experiments/fit_tomography.py render_self [seeds]            # the same views rendered by cloudfit
+    python experiments/fit_tomography.py render_thin [seeds] [size] [spp_per_half] [tau_max]
+                            # AT3D's regime: the same clouds thinned to a largest optical thickness along view 0
+                            # of tau_max (17), views 0, 2, 3, 4, 6, 8 -> out/tomography/thin<k>/; fit_thin fits them
     python experiments/fit_tomography.py fit_self [seeds] [views] [iters] [key=value ...] [sub=NAME]
                             # fits of those (out/tomography/self<k>/fit<n><NAME>/; also for fit: FitOptions overrides)
+    python experiments/fit_tomography.py depth_split all|[seeds]        # the error split by depth from the views
     python experiments/fit_tomography.py table                          # -> docs/data/fit_tomography.csv
 
 ``voxels``: the metaball fit of n views (fit<n>/fitted_scene.toml; skipped when absent) voxelised on
@@ -60,6 +65,8 @@ from cloudfit.fit.views import orbit_cameras  # noqa: E402
 OUT = ROOT / "out" / "tomography"
 SUBSETS = {1: [0], 2: [0, 4], 3: [0, 3, 6], 5: [0, 2, 4, 6, 8], 9: list(range(9))}
 TAU = 15.0
+TAU_MAX = 17.0  # render_thin: AT3D states < 20 % below a maximum optical depth of 17
+THIN_VIEWS = [0, 2, 3, 4, 6, 8]  # render_thin renders the views of the 1-, 3- and 5-view subsets only
 
 
 def cameras(size: int) -> list:
@@ -75,31 +82,37 @@ def view_tau(sd: dict, view: int = 0) -> tuple[np.ndarray, float]:
     return view_optical_depth(sd, view)
 
 
-def scene_for(seed: int, size: int) -> dict:
+def scene_for(seed: int, size: int, tau_max: float | None = None) -> dict:
+    """The cloud of ``seed`` with its nine cameras; its extinction set so that the median optical
+    thickness along view 0 is TAU, or, with ``tau_max``, so that the largest is ``tau_max``."""
     sd = random_cloud_scene(seed, size=size, resolution=40)
     sd["camera"] = cameras(size)
     sd["medium"].update(g=0.85, albedo=0.999, phase="henyey_greenstein", rayleigh_fraction=0.0)
     sd["sun"].update(elevation_deg=40.0, azimuth_deg=300.0)
-    _, tau0 = view_tau(sd)
-    sd["medium"]["extinction_scale"] = float(sd["medium"]["extinction_scale"] * TAU / tau0)
+    tau, tau0 = view_tau(sd)
+    scale = TAU / tau0 if tau_max is None else tau_max / float(tau.max())
+    sd["medium"]["extinction_scale"] = float(sd["medium"]["extinction_scale"] * scale)
     return sd
 
 
-def render_cloud(seed: int, size: int, spp: int) -> Path:
+def render_cloud(seed: int, size: int, spp: int, prefix: str = "seed", tau_max: float | None = None,
+                 views: list | None = None) -> Path:
+    """Mitsuba views of the cloud of ``seed`` into out/tomography/<prefix><seed>/ (``views``: which of
+    the nine, default all; ``tau_max``: see ``scene_for``)."""
     import tomli_w
 
     from cloudfit.imageio import write_exr
     from cloudfit.mitsuba_export import mitsuba_module, render_mitsuba
     from cloudfit.scene import build_scene, parse_scene
 
-    d = OUT / f"seed{seed}"
+    d = OUT / f"{prefix}{seed}"
     d.mkdir(parents=True, exist_ok=True)
-    sd = scene_for(seed, size)
+    sd = scene_for(seed, size, tau_max)
     if not (d / "scene.toml").is_file():
         (d / "scene.toml").write_text(tomli_w.dumps(sd), encoding="utf-8")
     cfg = parse_scene(sd)
     seconds = 0.0
-    for v in range(cfg.num_views):
+    for v in range(cfg.num_views) if views is None else views:
         if (d / f"view{v}.exr").is_file():
             continue
         st = build_scene(cfg.view(v))
@@ -112,9 +125,10 @@ def render_cloud(seed: int, size: int, spp: int) -> Path:
         write_exr(d / f"view{v}.exr", 0.5 * (halves[0] + halves[1]), 1.0 - np.exp(-tau))
         print(f"seed{seed} view{v}: {time.perf_counter() - t0:.0f} s", flush=True)
     if not (d / "truth.json").is_file():
-        _, tau_med = view_tau(sd)
+        tau_px, tau_med = view_tau(sd)
         truth = dict(seed=seed, g=sd["medium"]["g"], albedo=sd["medium"]["albedo"], phase=sd["medium"]["phase"],
-                     optical_thickness_view0=tau_med, extinction_scale=sd["medium"]["extinction_scale"],
+                     optical_thickness_view0=tau_med, max_optical_thickness_view0=float(tau_px.max()),
+                     extinction_scale=sd["medium"]["extinction_scale"],
                      n_balls=len(sd["density"]["metaballs"]), spp=2 * spp, size=size,
                      mitsuba_variant=mitsuba_module().variant(), mitsuba_seconds=seconds)
         (d / "truth.json").write_text(json.dumps(truth, indent=1), encoding="utf-8")
@@ -181,7 +195,7 @@ def fit_cloud(seed: int, n_views: int, iters: list, prefix: str = "seed", overri
     err = density_volume_error((s.centres, s.radii, s.densities), true, float(s.extinction_scale),
                                truth["extinction_scale"])
     unc = res.uncertainty
-    row = dict(seed=seed, target=truth.get("target", "mitsuba"), views=n_views, variant=tag or "default",
+    row = dict(seed=seed, target=truth.get("target", "mitsuba"), cloud_set=prefix, views=n_views, variant=tag or "default",
                overrides=json.dumps(overrides or {}), status=res.status.name, balls=res.num_balls, true_balls=truth["n_balls"],
                density_rel_rmse=err["rel_rmse"], density_bias=err["bias"],
                tau_view0=unc.get("optical_thickness", {}).get("value", float("nan")),
@@ -189,31 +203,85 @@ def fit_cloud(seed: int, n_views: int, iters: list, prefix: str = "seed", overri
                true_tau_view0=truth["optical_thickness_view0"], g=float(s.g),
                g_sigma=unc.get("g", {}).get("sigma", float("nan")), true_g=truth["g"],
                worst_view_cloud_rel_rmse=res.metrics["cloud_rel_rmse"], fit_s=seconds)
+    row.update(depth_split(d, out, n_views))
     (out / "tomography.json").write_text(json.dumps(row, indent=1), encoding="utf-8")
     print(json.dumps(row), flush=True)
     return row
 
 
+def depth_split(d: Path, fit_dir: Path, n_views: int, tau_split: float = 5.0) -> dict:
+    """The 3-D error split by how deep each voxel sits from the views (``cloudfit.fit.visibility``):
+    on the 64^3 grid of ``density_volume_error``, the views' optical depth to every voxel in the true
+    field, the error over the voxels within ``tau_split`` of some view ("seen") and beyond it from
+    every view ("hidden"), the hidden share of the true and of the fitted cloud (the latter in its own
+    field: what the fit reports without the truth), and the true cloud's largest optical depth from
+    view 0 (AT3D's < 20 % is stated below a maximum optical depth of 17)."""
+    from cloudfit.fit.visibility import hidden_fraction, split_error, view_optical_depth
+    from cloudfit.scene import build_scene, load_scene
+    from forward.metaballs import grid_spec_for_metaballs, voxelize_metaballs
+
+    truth = json.loads((d / "truth.json").read_text())
+    cfg, fitted = load_scene(d / "scene.toml"), load_scene(fit_dir / "fitted_scene.toml")
+
+    def balls(c):
+        b = c.density.metaballs
+        return tuple(torch.tensor(v, dtype=torch.float64) for v in
+                     ([x["centre"] for x in b], [x["radius"] for x in b], [x["density"] for x in b]))
+
+    ct, rt, dt = balls(cfg)
+    cf, rf, df = balls(fitted)
+    spec = grid_spec_for_metaballs(torch.cat([cf, ct]), torch.cat([rf, rt]), 64, 1.0)
+    with torch.no_grad():
+        bt = truth["extinction_scale"] * voxelize_metaballs(ct, rt, dt, spec)
+        bf = float(fitted.medium.extinction_scale) * voxelize_metaballs(cf, rf, df, spec)
+    cams = [build_scene(cfg.view(i)).camera for i in SUBSETS[n_views]]
+    tau_true = view_optical_depth(bt, spec, cams)
+    seen, hidden = split_error(bf, bt, tau_true, (0.0, tau_split, float("inf")))
+    tau0 = view_optical_depth(bt, spec, cams[:1])
+    return dict(tau_split=tau_split, rel_rmse_seen=seen["rel_rmse"], bias_seen=seen["bias"],
+                rel_rmse_hidden=hidden["rel_rmse"], bias_hidden=hidden["bias"], hidden_error_share=hidden["error_share"],
+                true_hidden_share=hidden["true_share"],
+                fit_hidden_share=hidden_fraction(bf, view_optical_depth(bf, spec, cams), tau_split),
+                true_max_tau_view0=float(tau0[bt > 0].max()))
+
+
+def add_depth_split(paths: list) -> None:
+    """``depth_split`` for finished fits (their tomography.json updated in place, atomically)."""
+    from cloudfit.fsutil import write_atomic
+
+    for p in paths:
+        row = json.loads(p.read_text())
+        fit_dir = p.parent
+        row.update(depth_split(fit_dir.parent, fit_dir, int(row["views"])))
+        write_atomic(p, json.dumps(row, indent=1))
+        print(f"{fit_dir}: seen {row['rel_rmse_seen']:.1%} / {row['bias_seen']:+.1%}, hidden {row['rel_rmse_hidden']:.1%} / "
+              f"{row['bias_hidden']:+.1%} ({row['true_hidden_share']:.0%} of the truth, fit says "
+              f"{row['fit_hidden_share']:.0%}), max tau view 0 {row['true_max_tau_view0']:.1f}", flush=True)
+
+
 def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
                 ms_method: str = "discrete_ordinates", smooth_weight: float = 0.1, optimizer: str = "adam",
-                lr: float = 0.2) -> dict | None:
+                lr: float = 0.2, prefix: str = "seed", tag: str = "") -> dict | None:
+    """Voxel refinement of the metaball fit out/tomography/<prefix><seed>/fit<n_views><tag>/ ->
+    voxels<n_views><tag>/."""
     import dataclasses
 
     from cloudfit.fit.views import load_views
     from cloudfit.fit.voxels import grid_volume_error, image_losses, refine_voxels, voxel_init
     from cloudfit.scene import load_metaball_arrays, load_scene
 
-    d = OUT / f"seed{seed}"
-    fitted = d / f"fit{n_views}" / "fitted_scene.toml"
+    d = OUT / f"{prefix}{seed}"
+    fit_dir = d / f"fit{n_views}{tag}"
+    fitted = fit_dir / "fitted_scene.toml"
     if not fitted.is_file():
-        print(f"seed{seed} views {n_views}: no metaball fit ({fitted} absent), skipped", flush=True)
+        print(f"{prefix}{seed} views {n_views}: no metaball fit ({fitted} absent), skipped", flush=True)
         return None
     cfg = load_scene(d / "scene.toml")
     idx = SUBSETS[n_views]
     sub = dataclasses.replace(cfg, camera=cfg.cameras[idx[0]], cameras=[cfg.cameras[i] for i in idx])
     views = load_views([d / f"view{i}.exr" for i in idx], scene=sub)
     fcfg = load_scene(fitted)
-    report = json.loads((d / f"fit{n_views}" / "report.json").read_text())
+    report = json.loads((fit_dir / "report.json").read_text())
     exposure = float(report.get("physical", {}).get("exposure_stops", 0.0))
     truth = json.loads((d / "truth.json").read_text())
     balls = cfg.density.metaballs
@@ -241,9 +309,9 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
     e_init = grid_volume_error(init, true, ext_fit, ext_true)
     e_true = grid_volume_error(true_grid, true, ext_fit, ext_true)
     err = grid_volume_error(res.density, true, ext_fit, ext_true)
-    meta = json.loads((d / f"fit{n_views}" / "tomography.json").read_text()) \
-        if (d / f"fit{n_views}" / "tomography.json").is_file() else {}
-    row = dict(seed=seed, views=n_views, method="voxels", status="max_iterations",
+    meta = json.loads((fit_dir / "tomography.json").read_text()) if (fit_dir / "tomography.json").is_file() else {}
+    row = dict(seed=seed, target=truth.get("target", "mitsuba"), cloud_set=prefix, views=n_views, variant=tag or "default",
+               method="voxels", status="max_iterations",
                density_rel_rmse=err["rel_rmse"], density_bias=err["bias"],
                init_rel_rmse=e_init["rel_rmse"], init_bias=e_init["bias"],
                truth_on_grid_rel_rmse=e_true["rel_rmse"], truth_on_grid_bias=e_true["bias"],
@@ -254,7 +322,7 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
                smooth_weight=smooth_weight, optimizer=optimizer, lr=lr, evaluations=len(res.history),
                fit_s=res.time_s, metaball_fit_s=meta.get("fit_s", float("nan")),
                curve_evaluation_imageloss_rmse_bias=curve)
-    out = d / f"voxels{n_views}"
+    out = d / f"voxels{n_views}{tag}"
     out.mkdir(exist_ok=True)
     np.savez(out / "density.npz", density=res.density.values.numpy(), lower=np.array(init.spec.lower),
              upper=np.array(init.spec.upper), carved=res.carved.numpy(),
@@ -266,10 +334,12 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
 
 def table() -> None:
     rows = []
-    for p in sorted(OUT.glob("seed*/fit*/tomography.json")) + sorted(OUT.glob("self*/fit*/tomography.json")):
+    for p in (sorted(OUT.glob("seed*/fit*/tomography.json")) + sorted(OUT.glob("self*/fit*/tomography.json"))
+              + sorted(OUT.glob("thin*/fit*/tomography.json"))):
         r = json.loads(p.read_text())
         rows.append({"method": "metaballs", **r})
-    for p in sorted(OUT.glob("seed*/voxels*/tomography.json")):  # the csv leaves the per-iteration curve out
+    # the csv leaves the per-iteration curve out
+    for p in sorted(OUT.glob("seed*/voxels*/tomography.json")) + sorted(OUT.glob("thin*/voxels*/tomography.json")):
         rows.append({k: v for k, v in json.loads(p.read_text()).items() if not isinstance(v, list)})
     rows.sort(key=lambda r: (r.get("target", "mitsuba"), r["seed"], r["views"], r["method"] != "metaballs"))
     path = ROOT / "docs" / "data" / "fit_tomography.csv"
@@ -295,7 +365,7 @@ def table() -> None:
 def main() -> None:
     torch.set_num_threads(1)
     cmd = sys.argv[1] if len(sys.argv) > 1 else "table"
-    seeds = [int(s) for s in sys.argv[2].split(",")] if len(sys.argv) > 2 else [0]
+    seeds = [int(s) for s in sys.argv[2].split(",")] if len(sys.argv) > 2 and sys.argv[2] != "all" else [0]
     if cmd == "render":
         size = int(sys.argv[3]) if len(sys.argv) > 3 else 48
         spp = int(sys.argv[4]) if len(sys.argv) > 4 else 16
@@ -307,10 +377,22 @@ def main() -> None:
         dr.set_thread_count(1)
         for s in seeds:
             render_cloud(s, size, spp)
+    elif cmd == "render_thin":  # AT3D's regime: the largest optical thickness along view 0 set to TAU_MAX
+        size = int(sys.argv[3]) if len(sys.argv) > 3 else 48
+        spp = int(sys.argv[4]) if len(sys.argv) > 4 else 128
+        tau_max = float(sys.argv[5]) if len(sys.argv) > 5 else TAU_MAX
+        import drjit as dr
+
+        from cloudfit.mitsuba_export import mitsuba_module
+
+        mitsuba_module()
+        dr.set_thread_count(1)
+        for s in seeds:
+            render_cloud(s, size, spp, prefix="thin", tau_max=tau_max, views=THIN_VIEWS)
     elif cmd == "render_self":
         for s in seeds:
             render_self(s)
-    elif cmd in ("fit", "fit_self"):
+    elif cmd in ("fit", "fit_self", "fit_thin"):
         views = [int(v) for v in sys.argv[3].split(",")] if len(sys.argv) > 3 else [1, 2, 3, 5, 9]
         iters = [int(v) for v in sys.argv[4].split(",")] if len(sys.argv) > 4 else [100, 120, 30]
         # then FitOptions overrides key=value (values as JSON where they parse) and sub=NAME (fit<n><NAME>/)
@@ -324,8 +406,13 @@ def main() -> None:
                 overrides[k] = v
         for s in seeds:
             for n in views:
-                fit_cloud(s, n, iters, prefix="self" if cmd == "fit_self" else "seed", overrides=overrides, tag=sub)
-    elif cmd == "voxels":
+                fit_cloud(s, n, iters, prefix={"fit": "seed", "fit_self": "self", "fit_thin": "thin"}[cmd],
+                          overrides=overrides, tag=sub)
+    elif cmd == "depth_split":  # python experiments/fit_tomography.py depth_split all (or seeds): finished fits
+        folders = [OUT] if sys.argv[2:3] == ["all"] else [OUT / f"{pre}{s}" for s in seeds for pre in ("seed", "self", "thin")]
+        paths = [p for f in folders for p in sorted(f.glob("fit*/tomography.json" if f != OUT else "*/fit*/tomography.json"))]
+        add_depth_split(paths)
+    elif cmd in ("voxels", "voxels_thin"):  # then optionally sub=NAME: start from fit<n><NAME>/
         views = [int(v) for v in sys.argv[3].split(",")] if len(sys.argv) > 3 else [1, 2, 3, 5, 9]
         iters = int(sys.argv[4]) if len(sys.argv) > 4 else 20
         resolution = int(sys.argv[5]) if len(sys.argv) > 5 else 28
@@ -333,9 +420,11 @@ def main() -> None:
         smooth_weight = float(sys.argv[7]) if len(sys.argv) > 7 else 0.1
         optimizer = sys.argv[8] if len(sys.argv) > 8 else "adam"
         lr = float(sys.argv[9]) if len(sys.argv) > 9 else 0.2
+        tag = sys.argv[10].split("=", 1)[1] if len(sys.argv) > 10 else ""
         for s in seeds:
             for n in views:
-                voxel_cloud(s, n, iters, resolution, ms_method, smooth_weight, optimizer, lr)
+                voxel_cloud(s, n, iters, resolution, ms_method, smooth_weight, optimizer, lr,
+                            prefix="thin" if cmd == "voxels_thin" else "seed", tag=tag)
     table()
 
 
