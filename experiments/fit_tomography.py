@@ -22,7 +22,7 @@ of extinction x density on one 64^3 grid around both clouds (voxels where either
     python experiments/fit_tomography.py render [seeds] [size] [spp_per_half]
     python experiments/fit_tomography.py fit [seeds] [views] [iters]     # e.g. fit 0 1,3,5 60,80,30
     python experiments/fit_tomography.py voxels|voxels_thin [seeds] [views] [iters] [resolution] [ms_method]
-                            [smooth_weight] [optimizer] [lr] [sub=NAME]
+                            [smooth_weight] [optimizer] [lr] [sub=NAME] [discrepancy=1] [ordinates_n=N]
     python experiments/fit_tomography.py render_self [seeds]            # the same views rendered by cloudfit
     python experiments/fit_tomography.py render_thin [seeds] [size] [spp_per_half] [tau_max]
                             # AT3D's regime: the same clouds thinned to a largest optical thickness along view 0
@@ -261,9 +261,11 @@ def add_depth_split(paths: list) -> None:
 
 def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
                 ms_method: str = "discrete_ordinates", smooth_weight: float = 0.1, optimizer: str = "adam",
-                lr: float = 0.2, prefix: str = "seed", tag: str = "") -> dict | None:
+                lr: float = 0.2, prefix: str = "seed", tag: str = "", discrepancy: bool = False,
+                ordinates_n: int = 2) -> dict | None:
     """Voxel refinement of the metaball fit out/tomography/<prefix><seed>/fit<n_views><tag>/ ->
-    voxels<n_views><tag>/."""
+    voxels<n_views><tag>/ (``discrepancy``: stopped where the image loss reaches the targets' noise
+    loss from their two halves, ``voxels.noise_image_loss`` -> voxels<n_views><tag>_dp/)."""
     import dataclasses
 
     from cloudfit.fit.views import load_views
@@ -288,7 +290,7 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
     true = ([b["centre"] for b in balls], [b["radius"] for b in balls], [b["density"] for b in balls])
     ext_fit, ext_true = float(fcfg.medium.extinction_scale), float(truth["extinction_scale"])
     init = voxel_init(load_metaball_arrays(fcfg), resolution=resolution, margin_voxels=3.0)
-    kw = dict(ms_method=ms_method, sky_elements=6, ordinates_n=2, exposure_stops=exposure)
+    kw = dict(ms_method=ms_method, sky_elements=6, ordinates_n=ordinates_n, exposure_stops=exposure)
     # the truth on the same grid: what the grid can represent, and its own image losses (noise + model)
     from forward.grid import DensityGrid
     from forward.metaballs import voxelize_metaballs
@@ -304,8 +306,14 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
             e = grid_volume_error(DensityGrid(rho, init.spec), true, ext_fit, ext_true)
             curve.append([h["evaluation"], round(h["image_loss"], 4), round(e["rel_rmse"], 4), round(e["bias"], 4)])
 
+    noise_loss = None
+    if discrepancy:
+        from cloudfit.fit.voxels import noise_image_loss
+
+        halves = [np.load(d / f"halves{i}.npz") for i in idx]
+        noise_loss = noise_image_loss(views, [0.5 * (h["a"] - h["b"]) for h in halves])
     res = refine_voxels(views, fcfg, init, iters=iters, smooth_weight=smooth_weight, optimizer=optimizer, lr=lr,
-                        progress=progress, **kw)
+                        progress=progress, noise_loss=noise_loss, **kw)
     e_init = grid_volume_error(init, true, ext_fit, ext_true)
     e_true = grid_volume_error(true_grid, true, ext_fit, ext_true)
     err = grid_volume_error(res.density, true, ext_fit, ext_true)
@@ -320,9 +328,10 @@ def voxel_cloud(seed: int, n_views: int, iters: int = 20, resolution: int = 28,
                g=float(fcfg.medium.g), true_g=truth["g"], grid="x".join(map(str, init.spec.shape)),
                iters=iters, ms_method=ms_method, carved_voxels=res.info["carved_voxels"],
                smooth_weight=smooth_weight, optimizer=optimizer, lr=lr, evaluations=len(res.history),
-               fit_s=res.time_s, metaball_fit_s=meta.get("fit_s", float("nan")),
-               curve_evaluation_imageloss_rmse_bias=curve)
-    out = d / f"voxels{n_views}{tag}"
+               fit_s=res.time_s, metaball_fit_s=meta.get("fit_s", float("nan")), noise_loss=noise_loss,
+               ordinates_n=ordinates_n,
+               stopped_by=res.info["stopped_by"], curve_evaluation_imageloss_rmse_bias=curve)
+    out = d / f"voxels{n_views}{tag}{'_dp' if discrepancy else ''}{f'_n{ordinates_n}' if ordinates_n != 2 else ''}"
     out.mkdir(exist_ok=True)
     np.savez(out / "density.npz", density=res.density.values.numpy(), lower=np.array(init.spec.lower),
              upper=np.array(init.spec.upper), carved=res.carved.numpy(),
@@ -420,11 +429,12 @@ def main() -> None:
         smooth_weight = float(sys.argv[7]) if len(sys.argv) > 7 else 0.1
         optimizer = sys.argv[8] if len(sys.argv) > 8 else "adam"
         lr = float(sys.argv[9]) if len(sys.argv) > 9 else 0.2
-        tag = sys.argv[10].split("=", 1)[1] if len(sys.argv) > 10 else ""
+        opts = dict(a.split("=", 1) for a in sys.argv[10:])  # sub=NAME, discrepancy=1
         for s in seeds:
             for n in views:
                 voxel_cloud(s, n, iters, resolution, ms_method, smooth_weight, optimizer, lr,
-                            prefix="thin" if cmd == "voxels_thin" else "seed", tag=tag)
+                            prefix="thin" if cmd == "voxels_thin" else "seed", tag=opts.get("sub", ""),
+                            discrepancy=opts.get("discrepancy", "0") == "1", ordinates_n=int(opts.get("ordinates_n", 2)))
     table()
 
 

@@ -117,3 +117,29 @@ def test_cloud_hull_of_several_views():
     hull = cloud_hull(g.spec, cams, sky_in_0)
     assert torch.equal(hull, anyone & ~seen[0])
     assert bool((~seen[0] & (seen[1] | seen[2])).any())  # some voxels only the other cameras see: kept
+
+
+def test_the_discrepancy_principle_stops_at_the_noise_loss_and_noise_image_loss_is_exact():
+    """noise_image_loss: a target plus noise n scores sum w n^2 / sum w t^2 per view (checked by
+    hand); refine_voxels(noise_loss=L) stops at the first evaluation whose image loss is <= L and
+    returns that iterate, not the lowest loss it would have reached."""
+    from cloudfit.fit.voxels import noise_image_loss
+
+    cfg = _scene(size=16)
+    true = build_scene(cfg, device="cpu", dtype=torch.float32).density
+    targets = _targets(cfg, true.values)
+    rng = np.random.default_rng(0)
+    noise = [0.05 * float(t.image[t.cloud].mean()) * rng.standard_normal(t.image.shape) for t in targets]
+    by_hand = sum(float((t.weight[..., None] * n ** 2).sum() / (t.weight[..., None] * t.image ** 2).sum())
+                  for t, n in zip(targets, noise, strict=True))
+    assert noise_image_loss(targets, noise) == pytest.approx(by_hand, rel=1e-9)
+    k = torch.ones(1, 1, 3, 3, 3) / 27
+    init = DensityGrid(F.conv3d(true.values[None, None], k, padding=1)[0, 0] * 0.5, true.spec)
+    kw = dict(ms_method="none", sky_elements=0, optimizer="adam", lr=0.2)
+    free = refine_voxels(targets, cfg, init, iters=12, **kw)
+    losses = [h["image_loss"] for h in free.history]
+    level = 0.5 * (losses[2] + losses[3])  # between the 3rd and the 4th evaluation's image loss
+    assert losses[2] > level > losses[3] > free.image_loss
+    stopped = refine_voxels(targets, cfg, init, iters=12, noise_loss=level, **kw)
+    assert len(stopped.history) == 4 and stopped.info["stopped_by"] == "noise_loss"
+    assert stopped.image_loss == pytest.approx(losses[3], rel=1e-6) and stopped.info["discrepancy"]["evaluation"] == 4

@@ -154,6 +154,21 @@ def cloud_hull(spec: GridSpec, cameras: list, clouds: list) -> torch.Tensor:
     return seen & ~on_sky
 
 
+def noise_image_loss(targets: list, noise_images: list) -> float:
+    """The summed normalised l2 image loss (as ``VoxelObjective``'s) of each target plus its noise
+    image (H, W, 3): what a perfect model scores against these targets, the discrepancy principle's
+    level for ``refine_voxels(noise_loss=...)``. For two independent renders a and b whose mean is the
+    target, the noise image is (a - b) / 2."""
+    from cloudfit.fit.losses import LevelData, LossFunction
+
+    total = 0.0
+    for tg, noise in zip(targets, noise_images, strict=True):
+        img = torch.as_tensor(tg.image, dtype=torch.float64)
+        data = LevelData(img, torch.as_tensor(tg.weight, dtype=torch.float64), torch.as_tensor(tg.cloud), 0)
+        total += float(LossFunction({"l2": 1.0}, data).total(img + torch.as_tensor(noise, dtype=torch.float64)))
+    return total
+
+
 def smoothness(x: torch.Tensor) -> torch.Tensor:
     """Mean over the 3 (n-1) n^2 neighbour pairs of the squared difference of ``x`` (nx, ny, nz)."""
     d = [torch.diff(x, dim=a) for a in range(3)]
@@ -215,7 +230,8 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
                   smooth_weight: float = 1e-3, carve_weight: float = 1e-2, carve_dilate_px: int = 1,
                   floor: float = 1e-2, floor_carved: float = 1e-4, optimizer: str = "adam", lr: float = 0.2,
                   exposure_stops: float = 0.0, history_size: int = 20, time_limit_s: float | None = None,
-                  dtype: torch.dtype = torch.float32, device=None, progress=None) -> VoxelResult:
+                  dtype: torch.dtype = torch.float32, device=None, progress=None,
+                  noise_loss: float | None = None) -> VoxelResult:
     """Fit one density per voxel of ``init_density``'s grid to the target images.
 
     Args:
@@ -243,6 +259,11 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
         time_limit_s: stop after this wall time (checked every 10 L-BFGS iterations / every step).
         dtype, device: of the renders (default: init_density's device).
         progress: optional callable(entry: dict, density (nx, ny, nz) tensor) after each evaluation.
+        noise_loss: the image loss that the targets' noise alone gives (summed over the views, e.g.
+            from two independent renders: ``noise_image_loss``): the discrepancy principle stops at
+            the first evaluation whose image loss falls to it and returns that iterate (below it the
+            voxels fit the noise: on the thinned five-view Mitsuba cloud the 3-D error rose from 28 %
+            to 38 % while the image loss fell past the truth's own). None = run ``iters``.
     """
     device = torch.device(device) if device is not None else init_density.values.device
     spec = init_density.spec
@@ -266,6 +287,7 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
         return total, image, [float(v.detach()) for v in view_losses]
 
     last: dict = {}
+    stopped: dict = {}
 
     def closure():
         # L-BFGS re-evaluates the point it stopped at when stepped again: reuse that evaluation
@@ -282,8 +304,13 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
         history.append(h)
         if progress is not None:
             progress(h, F.softplus(x.detach()))
-        if math.isfinite(h["loss"]) and h["loss"] < best["loss"]:
+        if stopped:  # an L-BFGS line search may evaluate again after the stop: the stop's iterate stays
+            return total
+        if (math.isfinite(h["loss"]) and h["loss"] < best["loss"]) or (
+                noise_loss is not None and h["image_loss"] <= noise_loss):
             best.update(loss=h["loss"], x=x.detach().clone(), views=views, image=h["image_loss"])
+        if noise_loss is not None and h["image_loss"] <= noise_loss:  # the discrepancy principle
+            stopped.update(evaluation=h["evaluation"], image_loss=h["image_loss"], noise_loss=float(noise_loss))
         return total
 
     def out_of_time() -> bool:
@@ -295,7 +322,7 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
             [x], lr=1.0, max_iter=chunk, max_eval=int(1.25 * chunk), history_size=history_size,
             line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-12)
         done = 0
-        while done < iters and not out_of_time():
+        while done < iters and not out_of_time() and not stopped:
             opt.param_groups[0]["max_iter"] = min(chunk, iters - done)
             n_before = opt.state[x].get("n_iter", 0)
             opt.step(closure)
@@ -307,7 +334,7 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
         opt = torch.optim.Adam([x], lr=lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=lr / 10)
         for _ in range(iters):
-            if out_of_time():
+            if out_of_time() or stopped:
                 break
             opt.step(closure)
             sched.step()
@@ -319,7 +346,8 @@ def refine_voxels(targets: list, scene_cfg, init_density: DensityGrid, *, iters:
                 sky_elements=obj.settings.sky_elements, smooth_weight=smooth_weight, carve_weight=carve_weight,
                 carved_voxels=int(carved.sum()), voxels=spec.num_voxels, shape=list(spec.shape),
                 initial_loss=history[0]["loss"] if history else float("nan"),
-                initial_image_loss=history[0]["image_loss"] if history else float("nan"))
+                initial_image_loss=history[0]["image_loss"] if history else float("nan"),
+                stopped_by="noise_loss" if stopped else "iters", discrepancy=dict(stopped) or None)
     return VoxelResult(DensityGrid(rho, spec), history, float(best.get("image", math.nan)), best["views"],
                        carved.cpu(), seconds, info)
 
