@@ -22,7 +22,8 @@ parts no view sees: the *visual hull*, the voxels that every view seeing them se
    and were tuned with the fit's thickness starts (``init_thickness_starts``); keeping its amount of
    cloud makes the two starts differ in shape only.
 
-Measured on the five-view tomography targets: docs/fitting.md ("A start from the views' visual hull").
+Measured on the tomography targets: docs/fitting.md ("A start from the views' visual hull, and where
+the 3-D error sits").
 """
 
 from __future__ import annotations

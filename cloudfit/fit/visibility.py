@@ -10,7 +10,8 @@ field it is what the fitter can state without the truth (``hidden_fraction``: ho
 cloud lies beyond ``tau_max`` from every view); in the true field it splits a tomography error into
 the voxels the views saw and those they did not (``split_error``).
 
-Measured on the five-view tomography targets: docs/fitting.md ("Where the 3-D error sits").
+Measured on the tomography targets: docs/fitting.md ("A start from the views' visual hull, and where
+the 3-D error sits").
 """
 
 from __future__ import annotations

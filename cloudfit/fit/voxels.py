@@ -32,7 +32,10 @@ smoothness tried, because the images do not pin the density down: the targets' M
 leave the truth's own image loss no lower than the metaballs' (0.53 vs 0.54), and the fit lowers
 the loss well below the truth's by piling density into the cloud's interior (2-3 voxels deep,
 x2-3), which a cloud of optical thickness ~15 hides from every view. Carving is not the problem: no
-true cloud is carved and carved voxels stay empty.
+true cloud is carved and carved voxels stay empty. On the same clouds thinned to a largest optical
+thickness of 17 (fit_tomography.py render_thin), started from five-view metaball fits at 40 / 34 %,
+it reaches 28 / 32 % within 5 evaluations and then 38 / 58 % at 40, fitting noise and model error;
+``noise_loss`` (the discrepancy principle) stops it only at evaluation 34 (n = 4) or never (n = 2).
 """
 
 from __future__ import annotations
