@@ -517,7 +517,10 @@ def _fit(target: Target | list, options: FitOptions | None, outdir: str | Path |
     fit_img, fit_alpha = view_images[0]
     valid = target.weight > 0
     metrics, view_metrics = image_metrics(targets, view_images, info)  # multi-view: the worst view's, and each
-    info["visibility"] = visibility_info(state, models)
+    try:  # a diagnostic: never let it end a finished fit
+        info["visibility"] = visibility_info(state, models)
+    except (RuntimeError, ValueError, MemoryError) as exc:
+        info["visibility"] = dict(error=f"{type(exc).__name__}: {exc}")
     if (status.ok and options.poor_fit_rmse > 0 and math.isfinite(metrics["cloud_rel_rmse"])
             and metrics["cloud_rel_rmse"] > options.poor_fit_rmse):
         message = (f"{FitStatus.poor_fit.message} (cloud relative RMSE {metrics['cloud_rel_rmse']:.0%}"
