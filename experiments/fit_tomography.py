@@ -365,7 +365,7 @@ def table() -> None:
                   f"{r['truth_on_grid_rel_rmse']:.1%}), image loss {r['image_loss_init']:.3f} -> {r['image_loss']:.3f} "
                   f"(truth {r['image_loss_truth']:.3f}), {r['fit_s']:.0f} s")
             continue
-        print(f"{r.get('target', 'mitsuba')} seed {r['seed']} views {r['views']}: "
+        print(f"{r.get('target', 'mitsuba')} {r.get('cloud_set', 'seed')}{r['seed']} views {r['views']} {r.get('variant', '')}: "
               f"density rel RMSE {r['density_rel_rmse']:.1%}, bias "
               f"{r['density_bias']:+.1%}, tau0 {r['tau_view0']:.1f} (true {r['true_tau_view0']:.1f}), g {r['g']:.3f}, "
               f"worst view cloud RMSE {r['worst_view_cloud_rel_rmse']:.1%}, {r['fit_s']:.0f} s")
