@@ -82,7 +82,7 @@ class FitOptions(Schema):
     init_views: Literal["auto", "hull", "first"] = key("auto", (
         "initial balls with several views: hull = a sphere packing of the views' visual hull (cloudfit.fit.hull_init; "
         "the amount of cloud of view 0's disc packing), first = view 0's disc packing at one depth (a flat sheet facing "
-        "view 0); auto = hull with two or more views"))
+        "view 0); auto = hull with two or more views (with one view every choice is view 0's disc packing)"))
     model: Literal["full", "single", "scene"] = key("full", (
         "forward model of the fit: full = orders >= 2 by ms_method and sky light on the cloud from sky_elements elements (the "
         "default); single = single scattering only (fast preview, biased: the missing orders are absorbed into g); scene = the "
