@@ -34,16 +34,17 @@ def image_metrics(targets, images, info) -> tuple[dict, list]:
     return metrics, per_view
 
 
-def visibility_info(state, models, tau_max: float = 5.0) -> dict:
+def visibility_info(state, models, tau_max: float = 5.0, resolution: int = 32) -> dict:
     """How much of the fitted cloud the views see (``cloudfit.fit.visibility``): the fraction of its
     integrated extinction deeper than optical depth ``tau_max`` from every view's camera, in the fitted
-    field on the model's grid, with a statement when that part is large."""
+    field voxelised at ``resolution`` voxels along its longest axis (at most the model's: a diagnostic,
+    0.14 s per view at 32, 2.2 s at 64, one thread), with a statement when that part is large."""
     from cloudfit.fit.visibility import hidden_fraction, view_optical_depth
 
     if state is None or state.num_balls == 0:
         return {}
     with torch.no_grad():
-        grid = models[0].density_grid(state)
+        grid = models[0].density_grid(state, min(int(resolution), int(models[0].resolution)))
         ext = grid.values.detach().double() * float(state.extinction_scale)
         tau = view_optical_depth(ext, grid.spec, [m.camera for m in models])
     inside = ext > 0
