@@ -72,30 +72,15 @@ def visual_hull(spec: GridSpec, cameras: list, clouds: list, dilate_px: int = 1,
 
 def pack_spheres(hull: np.ndarray, max_balls: int = 24, coverage: float = 0.97,
                  min_radius_voxels: float = 1.5) -> list[tuple[int, int, int, float]]:
-    """Greedy sphere packing of a voxel mask: list of (i, j, k, radius in voxels), the deepest
-    uncovered voxel first, radius = its Euclidean distance to the mask's outside (voxels beyond the
-    box count as outside)."""
+    """Greedy sphere packing of a voxel mask (``init.greedy_pack`` on its Euclidean distance
+    transform): list of (i, j, k, radius in voxels), the deepest uncovered voxel first, radius = its
+    distance to the mask's outside (voxels beyond the box count as outside)."""
     from scipy import ndimage
 
-    padded = np.pad(hull, 1)
-    dist = ndimage.distance_transform_edt(padded)[1:-1, 1:-1, 1:-1]
-    idx = np.indices(hull.shape).reshape(3, -1).T.astype(np.float64)
-    covered = np.zeros(hull.shape, dtype=bool)
-    total = max(int(hull.sum()), 1)
-    balls: list[tuple[int, int, int, float]] = []
-    while len(balls) < max_balls:
-        cand = np.where(hull & ~covered, dist, 0.0)
-        flat = int(np.argmax(cand))
-        rad = float(cand.flat[flat])
-        if rad < min_radius_voxels:
-            break
-        i, j, k = np.unravel_index(flat, hull.shape)
-        d2 = ((idx - (i, j, k)) ** 2).sum(1).reshape(hull.shape)
-        covered |= d2 <= rad * rad
-        balls.append((int(i), int(j), int(k), rad))
-        if (covered & hull).sum() >= coverage * total:
-            break
-    return balls
+    from cloudfit.fit.init import greedy_pack
+
+    dist = ndimage.distance_transform_edt(np.pad(hull, 1))[1:-1, 1:-1, 1:-1]
+    return [(i, j, k, rad) for (i, j, k), rad in greedy_pack(hull, dist, max_balls, coverage, min_radius_voxels)]
 
 
 def integrated_density(centres: torch.Tensor, radii: torch.Tensor, densities: torch.Tensor,

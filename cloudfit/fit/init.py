@@ -37,30 +37,42 @@ def distance_transform(mask: np.ndarray) -> np.ndarray:
     return np.where(mask, dt, 0.0)
 
 
+def greedy_pack(mask: np.ndarray, dist: np.ndarray, max_balls: int, coverage: float, min_radius: float,
+                covered: np.ndarray | None = None) -> list[tuple[tuple[int, ...], float]]:
+    """Greedy packing of a mask (any number of dimensions) with discs / spheres: repeatedly the
+    uncovered mask cell of largest ``dist`` (its distance to the outside, in cells) takes a ball of
+    that radius, and every cell within it counts as covered; stop at ``coverage`` of the mask covered,
+    at ``max_balls``, or when the largest distance left is below ``min_radius``. ``covered``: cells
+    covered from the start. Returns [(cell index, radius in cells)]."""
+    idx = np.indices(mask.shape).reshape(mask.ndim, -1).T.astype(np.float64)
+    covered = np.zeros(mask.shape, dtype=bool) if covered is None else covered.copy()
+    total = max(int(mask.sum()), 1)
+    balls: list[tuple[tuple[int, ...], float]] = []
+    while len(balls) < max_balls:
+        cand = np.where(mask & ~covered, dist, 0.0)
+        flat = int(np.argmax(cand))
+        rad = float(cand.flat[flat])
+        if rad < min_radius:
+            break
+        cell = tuple(int(i) for i in np.unravel_index(flat, mask.shape))
+        covered |= (((idx - cell) ** 2).sum(1) <= rad * rad).reshape(mask.shape)
+        balls.append((cell, rad))
+        if (covered & mask).sum() >= coverage * total:
+            break
+    return balls
+
+
 def pack_discs(mask: np.ndarray, max_balls: int = 24, coverage: float = 0.97, min_radius_px: float = 1.5,
                exclude: list[tuple[float, float, float]] | None = None) -> list[tuple[float, float, float]]:
-    """Greedy disc packing of a mask: list of (x, y, radius) in pixels (x right, y down, centres)."""
-    dt = distance_transform(mask)
+    """Greedy disc packing of a mask (``greedy_pack`` on its distance transform): list of (x, y,
+    radius) in pixels (x right, y down, centres); ``exclude``: discs (x, y, radius) already covered."""
     H, W = mask.shape
     yy, xx = np.mgrid[0:H, 0:W]
     covered = np.zeros_like(mask, dtype=bool)
     for x, y, r in exclude or []:
         covered |= (xx + 0.5 - x) ** 2 + (yy + 0.5 - y) ** 2 <= r * r
-    total = max(int(mask.sum()), 1)
-    discs: list[tuple[float, float, float]] = []
-    while len(discs) < max_balls:
-        cand = np.where(mask & ~covered, dt, 0.0)
-        idx = int(np.argmax(cand))
-        rad = float(cand.flat[idx])
-        if rad < min_radius_px:
-            break
-        y, x = divmod(idx, W)
-        cx, cy = x + 0.5, y + 0.5
-        covered |= (xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2 <= rad * rad
-        discs.append((cx, cy, rad))
-        if (covered & mask).sum() >= coverage * total:
-            break
-    return discs
+    packed = greedy_pack(mask, distance_transform(mask), max_balls, coverage, min_radius_px, covered)
+    return [(x + 0.5, y + 0.5, rad) for (y, x), rad in packed]
 
 
 def pixel_footprint(camera, depth_km: float) -> float:
