@@ -39,7 +39,7 @@ def test_optical_depth_to_a_camera_grows_by_k_h_per_voxel_inside_a_uniform_block
 
 def test_the_nearest_of_two_views_counts_and_the_hidden_fraction_follows():
     """Cameras on +x and -x: each voxel takes the smaller depth, so the depths are mirror-symmetric
-    in x; the hidden fraction is the share of extinction beyond tau_max, counted by hand."""
+    in x; the hidden fraction is the share of the block's columns beyond tau_max, counted by hand."""
     spec, ext = _block()
     tau = view_optical_depth(ext, spec, [_camera(1000.0), _camera(-1000.0)], samples=400)
     assert torch.allclose(tau, tau.flip(0), atol=1e-6)
@@ -47,9 +47,10 @@ def test_the_nearest_of_two_views_counts_and_the_hidden_fraction_follows():
     # the deepest voxels (centres at x = +-0.05 km): 0.6 km of the constant part to the face's last centre
     # (x = 0.65), then the trilinear ramp to zero over one voxel (k h / 2)
     assert float(tau[inside].max()) == pytest.approx(7.0 * 0.6 + 7.0 * 0.05, rel=1e-3)
-    for tau_max in (1.0, 3.0):
-        expected = float(ext[tau > tau_max].sum() / ext.sum())
-        assert hidden_fraction(ext, tau, tau_max) == pytest.approx(expected) and 0.0 < expected < 1.0
+    # the depth depends on x alone: voxel i (centre x_i = -0.95 + 0.1 i) of the 14 uniform columns (i = 3..16)
+    # lies k (0.7 - |x_i|) from the nearer face; beyond tau 1: i = 4..15 (12 of 14), beyond tau 3: i = 7..12 (6)
+    assert hidden_fraction(ext, tau, 1.0) == pytest.approx(12 / 14, rel=1e-9)
+    assert hidden_fraction(ext, tau, 3.0) == pytest.approx(6 / 14, rel=1e-9)
     assert hidden_fraction(torch.zeros_like(ext), tau) == 0.0
 
 
